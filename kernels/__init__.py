@@ -1,0 +1,1 @@
+"""Hot array kernels, each with a pure-JAX twin; imported as `mjxgrip.kernels`."""

@@ -1,0 +1,374 @@
+"""Task specification: frozen, hashable spec dataclasses and TOML loading with dotted overrides.
+
+A task is a tree of frozen dataclasses (`TaskSpec` at the root). Every field has a default, so the
+built-in default task is `TaskSpec()`; a TOML config file holds *overrides only*, and `--set
+section.key=value` overrides on top of it. Unknown sections or keys are rejected with the list of
+allowed ones. Specs are hashable, so a `TaskSpec` is a valid `static_argnames` value: one compile
+per task.
+
+Units: config keys carry their unit in the name (`_mm`, `_deg`, `_s`, `_n`, `_kg_m3`); the library
+converts to SI (metres, radians, seconds, newtons) at the boundary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "ConfigError",
+    "PartSpec",
+    "FingerSpec",
+    "SimSpec",
+    "PerturbSpec",
+    "AlignSpec",
+    "EngineSpec",
+    "VisionSpec",
+    "OptimizeSpec",
+    "TaskSpec",
+    "load_task",
+    "apply_overrides",
+    "task_to_dict",
+    "builtin_config",
+]
+
+
+class ConfigError(ValueError):
+    """A config file, override or spec value is invalid; the message names the field."""
+
+
+def _check_range(section: str, name: str, value: float, lo: float, hi: float) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value) and lo <= value <= hi):
+        raise ConfigError(f"{section}.{name} = {value!r} is out of range: allowed [{lo}, {hi}]")
+
+
+def _check_choice(section: str, name: str, value: str, allowed: Sequence[str]) -> None:
+    if value not in allowed:
+        raise ConfigError(f"{section}.{name} = {value!r} is not allowed: choose one of {list(allowed)}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PartSpec:
+    """The part to grasp. `kind="default"` is the built-in lever; `kind="mesh"` loads `path`."""
+
+    kind: str = "default"
+    path: str = ""
+    units: str = "mm"  # units of the mesh file: "m", "mm" or "in"
+    density_kg_m3: float = 7850.0  # steel
+    max_hulls: int = 8  # convex decomposition bound for a user mesh
+    max_hull_vertices: int = 48  # per hull; MJX convex collision cost grows with it
+
+    def __post_init__(self):
+        _check_choice("part", "kind", self.kind, ("default", "mesh"))
+        _check_choice("part", "units", self.units, ("m", "mm", "in"))
+        _check_range("part", "density_kg_m3", self.density_kg_m3, 100.0, 25000.0)
+        _check_range("part", "max_hulls", self.max_hulls, 1, 64)
+        _check_range("part", "max_hull_vertices", self.max_hull_vertices, 8, 256)
+        if self.kind == "mesh" and not self.path:
+            raise ConfigError("part.path is empty: part.kind = 'mesh' needs the path of an STL/OBJ file")
+
+
+@dataclasses.dataclass(frozen=True)
+class FingerSpec:
+    """Static finger topology and the initial (nominal) finger parameters.
+
+    `cut` picks the cut-out family; the parameters of all families are always present so that
+    the geometry has one fixed set of boxes. Lengths in mm, angles in degrees, force in newtons.
+    See `mjxgrip.geometry.FingerParams` for meanings and bounds.
+    """
+
+    cut: str = "v"  # "flat", "v", "flat_v" (cutfill), "trapezoid" (cutwidth + two wall angles)
+    length_mm: float = 40.0
+    width_mm: float = 12.0
+    depth_mm: float = 20.0
+    chfdepth: float = 0.2
+    chfangle_deg: float = 45.0
+    cutdepth_mm: float = 4.5
+    cutangle_deg: float = 90.0
+    cutfill: float = 0.0
+    cutwidth_mm: float = 2.0
+    wallangle1_deg: float = 45.0
+    wallangle2_deg: float = 45.0
+    tcpoffset_mm: float = 4.0
+    jawdist_mm: float = 0.0
+    stroke_mm: float = 60.0
+    force_n: float = 40.0
+
+    def __post_init__(self):
+        _check_choice("finger", "cut", self.cut, ("flat", "v", "flat_v", "trapezoid"))
+
+
+@dataclasses.dataclass(frozen=True)
+class SimSpec:
+    """Physics and the grasp schedule (approach -> close -> lift -> hold)."""
+
+    timestep_s: float = 0.002
+    iterations: int = 10
+    ls_iterations: int = 6
+    cone: str = "elliptic"
+    impratio: float = 10.0
+    friction_finger: float = 0.8  # finger <-> part sliding friction
+    friction_table: float = 0.3  # part <-> table sliding friction
+    approach_s: float = 0.08
+    close_s: float = 0.3
+    lift_s: float = 0.3
+    hold_s: float = 0.2
+    lift_mm: float = 30.0
+    tip_clearance_mm: float = 1.0  # finger tip height above the table while grasping
+
+    def __post_init__(self):
+        _check_range("sim", "timestep_s", self.timestep_s, 1e-4, 0.01)
+        _check_range("sim", "iterations", self.iterations, 1, 100)
+        _check_range("sim", "ls_iterations", self.ls_iterations, 1, 50)
+        _check_choice("sim", "cone", self.cone, ("elliptic", "pyramidal"))
+        _check_range("sim", "impratio", self.impratio, 1.0, 1000.0)
+        _check_range("sim", "friction_finger", self.friction_finger, 0.0, 3.0)
+        _check_range("sim", "friction_table", self.friction_table, 0.0, 3.0)
+        for name in ("approach_s", "close_s", "lift_s", "hold_s"):
+            _check_range("sim", name, getattr(self, name), 0.0, 10.0)
+        _check_range("sim", "lift_mm", self.lift_mm, 1.0, 500.0)
+        _check_range("sim", "tip_clearance_mm", self.tip_clearance_mm, 0.0, 50.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class PerturbSpec:
+    """Perturbations of the part's planar pose relative to the nominal grasp.
+
+    `mode="grid"`: a regular grid, `(min, max, steps)` per axis. `mode="uniform"`: `num_samples`
+    draws uniform in +-`sigma_*` per axis.
+    """
+
+    mode: str = "grid"
+    x_mm: tuple[float, float, int] = (-4.0, 4.0, 5)  # along the closing axis
+    y_mm: tuple[float, float, int] = (-4.0, 4.0, 9)  # lateral
+    theta_deg: tuple[float, float, int] = (-15.0, 15.0, 11)
+    sigma_x_mm: float = 3.0
+    sigma_y_mm: float = 3.0
+    sigma_theta_deg: float = 8.0
+    num_samples: int = 512
+    seed: int = 0
+
+    def __post_init__(self):
+        _check_choice("perturb", "mode", self.mode, ("grid", "uniform"))
+        for name in ("x_mm", "y_mm", "theta_deg"):
+            axis = getattr(self, name)
+            if len(axis) != 3:
+                raise ConfigError(f"perturb.{name} = {axis!r} must be [min, max, steps]")
+            lo, hi, steps = axis
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                raise ConfigError(f"perturb.{name} = {axis!r}: need finite min <= max")
+            _check_range("perturb", f"{name}[steps]", steps, 1, 1001)
+        _check_range("perturb", "sigma_x_mm", self.sigma_x_mm, 0.0, 50.0)
+        _check_range("perturb", "sigma_y_mm", self.sigma_y_mm, 0.0, 50.0)
+        _check_range("perturb", "sigma_theta_deg", self.sigma_theta_deg, 0.0, 90.0)
+        _check_range("perturb", "num_samples", self.num_samples, 1, 10_000_000)
+
+
+@dataclasses.dataclass(frozen=True)
+class AlignSpec:
+    """Tolerances of the final in-hand pose against the expected (nominal) one."""
+
+    tol_x_mm: float = 0.5
+    tol_y_mm: float = 0.5
+    tol_theta_deg: float = 1.0
+    target_rate: float = 0.99  # "can compensate" threshold on the compensation rate
+
+    def __post_init__(self):
+        for name in ("tol_x_mm", "tol_y_mm", "tol_theta_deg"):
+            _check_range("align", name, getattr(self, name), 1e-6, 100.0)
+        _check_range("align", "target_rate", self.target_rate, 0.0, 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class EngineSpec:
+    """Which physics engine runs the rollouts."""
+
+    engine: str = "auto"  # "auto": MJX on GPU, C MuJoCo (mujoco.rollout) otherwise
+    impl: str = "jax"  # MJX implementation: "jax" or "warp"
+    num_threads: int = 0  # C engine threads; 0 = all cores
+
+    def __post_init__(self):
+        _check_choice("engine", "engine", self.engine, ("auto", "mjx", "c"))
+        _check_choice("engine", "impl", self.impl, ("jax", "warp"))
+        _check_range("engine", "num_threads", self.num_threads, 0, 4096)
+
+
+@dataclasses.dataclass(frozen=True)
+class VisionSpec:
+    """Camera, synthetic scenes, templates and matcher (owned by mjxgrip.vision)."""
+
+    theta_step_deg: float = 5.0
+
+    def __post_init__(self):
+        _check_range("vision", "theta_step_deg", self.theta_step_deg, 0.05, 90.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizeSpec:
+    """Joint CMA-ES optimization (owned by mjxgrip.optimize)."""
+
+    num_generations: int = 30
+    population: int = 32
+    seed: int = 0
+
+    def __post_init__(self):
+        _check_range("optimize", "num_generations", self.num_generations, 1, 100_000)
+        _check_range("optimize", "population", self.population, 2, 100_000)
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """The whole task. `TaskSpec()` is the built-in default task."""
+
+    part: PartSpec = PartSpec()
+    finger: FingerSpec = FingerSpec()
+    sim: SimSpec = SimSpec()
+    perturb: PerturbSpec = PerturbSpec()
+    align: AlignSpec = AlignSpec()
+    engine: EngineSpec = EngineSpec()
+    vision: VisionSpec = VisionSpec()
+    optimize: OptimizeSpec = OptimizeSpec()
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading
+
+
+def _coerce(section: str, name: str, value: Any, annotation: Any) -> Any:
+    """Coerce a TOML/CLI value to the field's annotated type, or raise naming the field."""
+    origin = typing.get_origin(annotation)
+    where = f"{section}.{name}"
+    if annotation is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where} = {value!r} must be true or false")
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int | float) or int(value) != value:
+            raise ConfigError(f"{where} = {value!r} must be an integer")
+        return int(value)
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where} = {value!r} must be a number")
+        return float(value)
+    if annotation is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} = {value!r} must be a string")
+        return value
+    if origin is tuple:
+        args = typing.get_args(annotation)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where} = {value!r} must be a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(section, name, v, args[0]) for v in value)
+        if len(value) != len(args):
+            raise ConfigError(f"{where} = {value!r} must have {len(args)} entries")
+        return tuple(_coerce(section, name, v, a) for v, a in zip(value, args, strict=True))
+    raise ConfigError(f"{where}: unsupported field type {annotation!r}")
+
+
+def _section_types() -> dict[str, type]:
+    hints = typing.get_type_hints(TaskSpec)
+    return {f.name: hints[f.name] for f in dataclasses.fields(TaskSpec)}
+
+
+def _build_section(section: str, cls: type, base: Any, values: Mapping[str, Any]) -> Any:
+    hints = typing.get_type_hints(cls)
+    allowed = [f.name for f in dataclasses.fields(cls)]
+    updates = {}
+    for key, value in values.items():
+        if key not in allowed:
+            raise ConfigError(f"unknown key {section}.{key}: allowed keys are {allowed}")
+        updates[key] = _coerce(section, key, value, hints[key])
+    try:
+        return dataclasses.replace(base, **updates)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as e:  # pragma: no cover - defensive
+        raise ConfigError(f"{section}: {e}") from e
+
+
+def apply_overrides(task: TaskSpec, overrides: Mapping[str, Mapping[str, Any]]) -> TaskSpec:
+    """Return `task` with `{section: {key: value}}` overrides applied; unknown names are rejected."""
+    sections = _section_types()
+    replaced = {}
+    for section, values in overrides.items():
+        if section not in sections:
+            raise ConfigError(f"unknown section [{section}]: allowed sections are {list(sections)}")
+        if not isinstance(values, Mapping):
+            raise ConfigError(f"[{section}] must be a table of keys, got {values!r}")
+        replaced[section] = _build_section(
+            section, sections[section], getattr(task, section), values
+        )
+    return dataclasses.replace(task, **replaced)
+
+
+def _parse_value(text: str) -> Any:
+    """Parse the value of a `--set key=value` as TOML, falling back to a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def parse_dotted(assignments: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Parse `["section.key=value", ...]` into `{section: {key: value}}`."""
+    out: dict[str, dict[str, Any]] = {}
+    for item in assignments:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must look like section.key=value")
+        lhs, rhs = item.split("=", 1)
+        parts = lhs.strip().split(".")
+        if len(parts) != 2 or not all(parts):
+            raise ConfigError(f"override {item!r}: the name must be section.key, got {lhs!r}")
+        out.setdefault(parts[0], {})[parts[1]] = _parse_value(rhs.strip())
+    return out
+
+
+def builtin_config(name: str) -> Path:
+    """Path of a built-in preset (`default`, `smoke`, `quick`, ...) shipped in mjxgrip.configs."""
+    from importlib import resources
+
+    path = resources.files("mjxgrip.configs") / f"{name}.toml"
+    if not path.is_file():
+        raise ConfigError(f"no built-in config named {name!r}")
+    return Path(str(path))
+
+
+def load_task(path: str | Path | None = None, overrides: Sequence[str] = ()) -> TaskSpec:
+    """Load a task: defaults, then the TOML file at `path` (overrides only), then `overrides`.
+
+    Args:
+      path: a TOML file, or the name of a built-in preset, or None for the default task.
+      overrides: `section.key=value` strings applied last.
+
+    Raises:
+      ConfigError: missing file, bad TOML, unknown section/key, or a value out of range.
+    """
+    task = TaskSpec()
+    if path is not None:
+        p = Path(path)
+        if not p.exists() and p.suffix == "" and "/" not in str(path):
+            p = builtin_config(str(path))
+        if not p.is_file():
+            raise ConfigError(f"config file not found: {str(path)!r}")
+        try:
+            data = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{p}: invalid TOML: {e}") from e
+        task = apply_overrides(task, data)
+    if overrides:
+        task = apply_overrides(task, parse_dotted(overrides))
+    return task
+
+
+def task_to_dict(task: TaskSpec) -> dict[str, dict[str, Any]]:
+    """The resolved task as plain data (for JSON reports)."""
+    return {
+        f.name: {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(getattr(task, f.name)).items()}
+        for f in dataclasses.fields(task)
+    }
