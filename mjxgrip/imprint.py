@@ -39,9 +39,11 @@ Construction
    the path of a part that the closing jaws turn back into the seat: with sweep_z_m > 0 the imprint
    is a funnel that admits +-theta_max at its mouth and holds theta = 0 at the seat; with
    sweep_z_m = 0 it is a plain rotation sweep (a pocket loose in theta by +-theta_max).
-3. Boolean: blank minus the tool (trimesh.boolean, engine="manifold"), checked watertight and a
-   single body. The tool must leave walls of at least `min_wall_m` to the back face, the side faces
-   and the base; the imprint opens through the grasping face and may open through the tip.
+3. Boolean: blank minus the tool (trimesh.boolean, engine="manifold"), then sliver edges below
+   0.1 um collapsed (manifold3d `simplify`; surfaces move < 0.1 um) so the mesh stays watertight
+   through trimesh's vertex merging and an STL round trip; checked watertight and a single body.
+   The tool must leave walls of at least `min_wall_m` to the back face, the side faces and the
+   base; the imprint opens through the grasping face and may open through the tip.
 4. Convex decomposition: CoACD (`threshold`, no preprocessing since the input is manifold); each
    hull with more than `max_piece_vertices` vertices is replaced by the hull of a farthest-point
    subset of its vertices (a subset of a hull lies inside it, so simplification never adds
@@ -49,16 +51,37 @@ Construction
 5. Report: volumes, the union of the pieces against the mesh (relative volume deviation, excess =
    pieces outside the mesh, i.e. material that fills the imprint, as a fraction of the removed
    volume, and missing volume), and the surface deviation: exact point-to-triangle distances of
-   samples on each surface to the other (max and mean, metres). A decomposition that fills more than
-   `max_pocket_fill` of the imprint is an error.
+   samples on each surface to the other (max and mean, metres; samples on cut faces shared by two
+   pieces are left out). A decomposition that fills more than `max_pocket_fill` of the imprint, or
+   whose surface misses the mesh surface by more than `max_surface_deviation_m` (coverage, rechecked
+   after simplification), is an error.
+
+Use
+---
+    left, right = imprint_fingers(default_part_mesh(), length=0.04, width=0.012, depth=0.02,
+                                  tip_clearance=0.001, spec=ImprintSpec(press_depth_m=0.003))
+    export_stl(left, "left.stl")
+    for vertices, faces in simulation_geoms(left):   # finger frame, metres, float32 / int32
+        ...  # one <mesh> asset + one geom on the left finger body each
+    left.report["finger_to_part"]   # 4x4 pose of the finger frame in the part frame (nominal)
+    left.report["jaw_distance_m"]   # faces apart with the part seated
 
 MJX note: mesh shapes cannot be batched across designs in MJX (geom types and meshes are static), so
 an imprint finger is evaluated by batching over perturbations, one design per compile.
 
+Measured (default lever, blank 40 x 12 x 20 mm, tip 1 mm above the table, press 3 mm, default
+decomposition, 2-core CPU):
+* no sweep: 135 / 118 mm^3 removed (left / right), 9 / 11 pieces of <= 10 vertices, volume
+  deviation 1e-4, pieces fill 1.2 % / 0.9 % of the imprint, surface deviation max 0.15 / 0.06 mm,
+  mean < 1 um; about 4 s for both fingers (CoACD 1.6 + 2.2 s);
+* clearance 0.2 mm + sweep +-10 deg with a 2 mm lead-in (16 poses): 163 / 150 mm^3, 15 / 10
+  pieces of <= 14 vertices, fill 2-3.5 %, surface deviation max 0.13 mm; about 11 s for both;
+* coarser CoACD (threshold 0.05) fills 30 % of the imprint and is rejected by `max_pocket_fill`.
+
 Bad input raises ValueError naming the parameter and the allowed range: spec fields out of range,
-a part that does not fit the blank (`depth`, `press_depth_m`, `length`, `tip_clearance`), a
-clearance or sweep that cuts the blank through (`clearance_m`, `sweep_theta_rad` / `sweep_z_m`),
-and a decomposition over the bounds (`max_pieces`, `threshold`).
+a part that does not fit the blank (`depth`, `press_depth_m`, `length`, `tip_clearance`, `width`),
+a clearance or sweep that cuts the blank through (`clearance_m`, `sweep_theta_rad` / `sweep_z_m`),
+and a decomposition over the bounds (`max_pieces`, `threshold`, `max_piece_vertices`).
 """
 
 from __future__ import annotations
@@ -87,6 +110,7 @@ __all__ = [
 _ENGINE = "manifold"
 _SPHERE_SUBDIVISIONS = 2  # 162-vertex icosphere for the clearance offset
 _EPS_M = 1e-7  # geometric tolerance for fit checks (float32 booleans)
+_CLEAN_TOL_M = 1e-7  # sliver edges shorter than this are collapsed after the boolean
 _SHARED_FACE_TOL_M = 2e-5  # faces of two pieces closer than this are a shared cut face
 
 
@@ -120,6 +144,8 @@ class ImprintSpec:
       max_piece_vertices: bound on the vertices of one piece, [8, 256].
       threshold: CoACD concavity threshold (smaller = finer, more pieces), [0.01, 1].
       max_pocket_fill: largest fraction of the removed volume the pieces may fill, [0, 1].
+      max_surface_deviation_m: largest distance of the imprint mesh surface from the pieces'
+        surface (coverage after simplification), [1e-6, 0.01].
       min_wall_m: thinnest wall the imprint may leave to the back, side and base faces, [0, 0.01].
       num_surface_samples: samples per surface for the surface deviation, [100, 100000].
       seed: seed of CoACD and of the surface sampling.
@@ -135,6 +161,7 @@ class ImprintSpec:
     max_piece_vertices: int = 32
     threshold: float = 0.01
     max_pocket_fill: float = 0.1
+    max_surface_deviation_m: float = 0.00025
     min_wall_m: float = 0.0005
     num_surface_samples: int = 2000
     seed: int = 0
@@ -150,6 +177,7 @@ class ImprintSpec:
         _check("max_piece_vertices", self.max_piece_vertices, 8, 256, integer=True)
         _check("threshold", self.threshold, 0.01, 1.0)
         _check("max_pocket_fill", self.max_pocket_fill, 0.0, 1.0)
+        _check("max_surface_deviation_m", self.max_surface_deviation_m, 1e-6, 0.01)
         _check("min_wall_m", self.min_wall_m, 0.0, 0.01)
         _check("num_surface_samples", self.num_surface_samples, 100, 100_000, integer=True)
         _check("seed", self.seed, 0, 2**31 - 1, integer=True)
@@ -214,24 +242,37 @@ def _volume(mesh: trimesh.Trimesh) -> float:
     return float(mesh.volume) if len(mesh.faces) else 0.0
 
 
+def _to_manifold(mesh: trimesh.Trimesh):
+    import manifold3d
+
+    return manifold3d.Manifold(
+        mesh=manifold3d.Mesh(
+            vert_properties=np.asarray(mesh.vertices, np.float32),
+            tri_verts=np.asarray(mesh.faces, np.uint32),
+        )
+    )
+
+
+def _from_manifold(manifold) -> trimesh.Trimesh:
+    out = manifold.to_mesh()
+    return trimesh.Trimesh(out.vert_properties[:, :3], out.tri_verts, process=False)
+
+
 def _dilate(part: trimesh.Trimesh, clearance_m: float) -> trimesh.Trimesh:
     """Minkowski sum of the part with an icosphere of radius clearance_m (manifold3d)."""
     if clearance_m <= 0.0:
         return part.copy()
-    import manifold3d
-
     sphere = trimesh.creation.icosphere(subdivisions=_SPHERE_SUBDIVISIONS, radius=clearance_m)
+    return _from_manifold(_to_manifold(part).minkowski_sum(_to_manifold(sphere)))
 
-    def to_manifold(m):
-        return manifold3d.Manifold(
-            mesh=manifold3d.Mesh(
-                vert_properties=np.asarray(m.vertices, np.float32),
-                tri_verts=np.asarray(m.faces, np.uint32),
-            )
-        )
 
-    out = to_manifold(part).minkowski_sum(to_manifold(sphere)).to_mesh()
-    return trimesh.Trimesh(out.vert_properties[:, :3], out.tri_verts, process=False)
+def _clean(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """Collapse sliver edges below _CLEAN_TOL_M (manifold3d simplify, surfaces move less).
+
+    Coplanar faces of the swept copies leave sub-micrometre slivers in the boolean result; left
+    in, trimesh's vertex merging (1e-8 m, e.g. on STL reload) could make the mesh non-manifold.
+    """
+    return _from_manifold(_to_manifold(mesh).simplify(_CLEAN_TOL_M))
 
 
 def _check_part(part_mesh: trimesh.Trimesh) -> None:
@@ -242,7 +283,8 @@ def _check_part(part_mesh: trimesh.Trimesh) -> None:
     zmin = float(part_mesh.bounds[0, 2])
     if abs(zmin) > 1e-6:
         raise ValueError(
-            f"part_mesh must rest on the table with its bottom at z = 0: its lowest z is {zmin:.6g} m"
+            "part_mesh must rest on the table with its bottom at z = 0: its lowest z is "
+            f"{zmin:.6g} m"
         )
 
 
@@ -415,7 +457,7 @@ def imprint_mesh(
         raise ValueError(err)
 
     # Kept unprocessed: merging vertices at trimesh's 1e-8 tolerance can break manifold output.
-    mesh = trimesh.boolean.difference([blank, tool], engine=_ENGINE)
+    mesh = _clean(trimesh.boolean.difference([blank, tool], engine=_ENGINE))
     if not mesh.is_watertight or not mesh.is_volume:
         raise ValueError("the imprint boolean did not give a watertight volume (degenerate part?)")
     if mesh.body_count != 1:
@@ -543,8 +585,10 @@ def decompose_imprint(
       deviation (max/mean of pieces -> mesh and mesh -> pieces, metres).
 
     Raises:
-      ValueError: more pieces than `max_pieces` (names max_pieces and threshold), or pieces that
-        fill more than `max_pocket_fill` of the imprint (names threshold).
+      ValueError: more pieces than `max_pieces` (names max_pieces and threshold), pieces that
+        fill more than `max_pocket_fill` of the imprint (names threshold), or pieces whose surface
+        misses the mesh surface by more than `max_surface_deviation_m` (names
+        max_piece_vertices).
     """
     import coacd
 
@@ -565,7 +609,7 @@ def decompose_imprint(
         )
     pieces = []
     raw_vertex_counts = []
-    for v, f in raw:
+    for v, _ in raw:
         hull = trimesh.convex.convex_hull(np.asarray(v, np.float64))
         raw_vertex_counts.append(len(hull.vertices))
         pieces.append(_simplify_hull(hull, spec.max_piece_vertices))
@@ -608,6 +652,14 @@ def decompose_imprint(
                 f"{spec.max_pocket_fill}): lower imprint.threshold = {spec.threshold} (allowed "
                 f"[0.01, 1]) or raise imprint.max_piece_vertices = {spec.max_piece_vertices}"
             )
+    gap = report["surface_deviation_m"]["mesh_to_pieces_max"]
+    if gap > spec.max_surface_deviation_m:
+        raise ValueError(
+            f"the convex pieces miss the imprint surface by up to {gap * 1e3:.3f} mm "
+            f"(imprint.max_surface_deviation_m = {spec.max_surface_deviation_m * 1e3:.3g} mm): "
+            f"raise imprint.max_piece_vertices = {spec.max_piece_vertices} (allowed [8, 256]) or "
+            f"lower imprint.threshold = {spec.threshold} (allowed [0.01, 1])"
+        )
     return pieces, report
 
 
