@@ -83,7 +83,7 @@ log = logging.getLogger(__name__)
 LEVER_BOSS_CENTERS_M = (-0.014, 0.014)
 LEVER_BOSS_RADII_M = (0.005, 0.004)
 LEVER_THICKNESS_M = 0.008
-LEVER_SEGMENTS = 20
+LEVER_SEGMENTS = 16
 
 
 def default_part_mesh() -> trimesh.Trimesh:

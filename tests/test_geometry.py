@@ -123,9 +123,10 @@ def test_union_matches_csg_volume_and_boxes_stay_inside(cut, which):
     union = G.primitive_union_mesh(p, cut)
     assert exact.is_watertight and union.is_watertight
     v_formula = float(G.finger_volume(p, cut))
-    # The issue asks for 1%; the decomposition is exact, so float32 rounding is all that is left.
-    assert union.volume == pytest.approx(exact.volume, rel=1e-4)
-    assert exact.volume == pytest.approx(v_formula, rel=1e-4)
+    # The issue asks for 1%; the decomposition is exact, so float32 rounding (measured <= 1.2e-7)
+    # is all that is left.
+    assert union.volume == pytest.approx(exact.volume, rel=1e-6)
+    assert exact.volume == pytest.approx(v_formula, rel=1e-6)
     # No box pokes out of the finger: with the equal volumes above, union == finger.
     boxes = G.finger_boxes(p, cut)
     rng = np.random.default_rng(0)
@@ -137,6 +138,52 @@ def test_union_matches_csg_volume_and_boxes_stay_inside(cut, which):
     # Designs with a groove and a chamfer use every rotated box.
     if which[0] == "random" and cut != "flat":
         assert real.all(), dict(zip(G.FINGER_BOX_NAMES, real, strict=True))
+
+
+def _in_any_box(boxes: G.FingerBoxes, pts: np.ndarray) -> np.ndarray:
+    inside = np.zeros(len(pts), bool)
+    for i in range(G.NUM_FINGER_BOXES):
+        q = np.asarray(boxes.quat[i], np.float64)
+        rot = trimesh.transformations.quaternion_matrix(q)[:3, :3]
+        local = (pts - np.asarray(boxes.pos[i], np.float64)) @ rot
+        inside |= np.all(np.abs(local) <= np.asarray(boxes.half_size[i], np.float64) + 1e-9, 1)
+    return inside
+
+
+def _material_triangle_points(p: G.FingerParams, cut: str, rng) -> np.ndarray:
+    """Points in the three triangles the rotated boxes must fill: both wall triangles (between the
+    wall, z = -d and the mouth) and the chamfer triangle, with each triangle's vertices pulled 0.1%
+    towards its centroid (the corners a too-thin box leaves empty) and random interior points."""
+    g = jax.tree.map(float, G.groove_trapezoid(p, cut))
+    length, width, depth = float(p.length), float(p.width), float(p.depth)
+    c = float(p.chfdepth) * width
+    x_c = length - c / math.tan(float(p.chfangle))
+
+    def fill(tri2d):
+        tri2d = np.asarray(tri2d)
+        centre = tri2d.mean(0)
+        corners = centre + (1 - 1e-3) * (tri2d - centre)
+        bary = rng.dirichlet(np.ones(3), 400)
+        return np.concatenate([corners, (1 - 1e-4) * (bary @ tri2d) + 1e-4 * centre])
+
+    out = []
+    m1 = g.b1 + g.d * math.tan(g.beta1)
+    m2 = g.b2 + g.d * math.tan(g.beta2)
+    for tri in ([(-g.b1, -g.d), (-m1, 0.0), (-m1, -g.d)], [(g.b2, -g.d), (m2, 0.0), (m2, -g.d)]):
+        yz = fill(tri)
+        out.append(np.column_stack([rng.uniform(0, length, len(yz)), yz]))
+    xz = fill([(x_c, -width), (length, -width + c), (x_c, -width + c)])
+    out.append(np.column_stack([xz[:, 0], rng.uniform(-depth / 2, depth / 2, len(xz)), xz[:, 1]]))
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("which", DESIGNS[1:], ids=lambda w: f"{w[0]}{w[1] or ''}")
+@pytest.mark.parametrize("cut", ["v", "flat_v", "trapezoid"])
+def test_boxes_fill_the_wall_and_chamfer_triangles(cut, which):
+    p = _design(cut, which)
+    pts = _material_triangle_points(p, cut, np.random.default_rng(1))
+    covered = _in_any_box(G.finger_boxes(p, cut), pts)
+    assert covered.all(), f"{np.sum(~covered)} of {len(pts)} material points in no box"
 
 
 def test_flat_finger_union_is_plain_box_minus_chamfer():
