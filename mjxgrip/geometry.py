@@ -245,13 +245,16 @@ class FingerParams(NamedTuple):
           cut: if given, added as the "cut" key.
 
         Returns:
-          {spec key: float} for scalar params, {spec key: nested list} for batched ones.
+          {spec key: float} for scalar params, {spec key: nested list} for batched ones, rounded
+          to 7 significant digits (float32 precision).
         """
         out: dict[str, Any] = {} if cut is None else {"cut": cut}
         for field in FINGER_FIELDS:
             key, factor, _ = _SPEC_KEYS[field]
             value = np.asarray(getattr(self, field), dtype=np.float64) * factor
-            out[key] = float(value) if value.ndim == 0 else value.tolist()
+            # float32 holds ~7 significant digits: report those, not the binary rounding noise.
+            rounded = np.vectorize(lambda v: float(f"{v:.7g}"), otypes=[np.float64])(value)
+            out[key] = float(rounded) if value.ndim == 0 else rounded.tolist()
         return out
 
 

@@ -373,7 +373,9 @@ def test_spec_round_trip():
     assert float(p.chfangle) == pytest.approx(math.radians(spec.chfangle_deg))
     back = p.to_spec_dict(cut="trapezoid")
     for key, value in dataclasses.asdict(spec).items():
-        assert back[key] == (value if key == "cut" else pytest.approx(value, rel=1e-6)), key
+        assert back[key] == value, key  # exact: float32 noise is rounded away
+    batch = jax.tree.map(lambda x: jnp.stack([x, 2 * x]), p)
+    assert batch.to_spec_dict()["length_mm"] == [40.0, 80.0]
 
 
 def test_export_stl_round_trip(tmp_path):
