@@ -47,7 +47,8 @@ Construction
 4. Convex decomposition: CoACD (`threshold`, no preprocessing since the input is manifold); each
    hull with more than `max_piece_vertices` vertices is replaced by the hull of a farthest-point
    subset of its vertices (a subset of a hull lies inside it, so simplification never adds
-   material). More than `max_pieces` pieces is an error (raise `threshold` or `max_pieces`).
+   material); slivers below 0.001 mm^3 are dropped (counted in the report). More than
+   `max_pieces` pieces is an error (raise `threshold` or `max_pieces`).
 5. Report: volumes, the union of the pieces against the mesh (relative volume deviation, excess =
    pieces outside the mesh, i.e. material that fills the imprint, as a fraction of the removed
    volume, and missing volume), and the surface deviation: exact point-to-triangle distances of
@@ -111,6 +112,7 @@ _ENGINE = "manifold"
 _SPHERE_SUBDIVISIONS = 2  # 162-vertex icosphere for the clearance offset
 _EPS_M = 1e-7  # geometric tolerance for fit checks (float32 booleans)
 _CLEAN_TOL_M = 1e-7  # sliver edges shorter than this are collapsed after the boolean
+_MIN_PIECE_VOLUME_M3 = 1e-12  # 0.001 mm^3: smaller hulls are dropped (slivers)
 _SHARED_FACE_TOL_M = 2e-5  # faces of two pieces closer than this are a shared cut face
 
 
@@ -609,11 +611,18 @@ def decompose_imprint(
         )
     pieces = []
     raw_vertex_counts = []
+    dropped_volume = 0.0
     for v, _ in raw:
         hull = trimesh.convex.convex_hull(np.asarray(v, np.float64))
         raw_vertex_counts.append(len(hull.vertices))
-        pieces.append(_simplify_hull(hull, spec.max_piece_vertices))
+        hull = _simplify_hull(hull, spec.max_piece_vertices)
+        if hull.volume < _MIN_PIECE_VOLUME_M3:  # slivers MuJoCo may reject; counted as missing
+            dropped_volume += max(float(hull.volume), 0.0)
+            continue
+        pieces.append(hull)
     pieces = tuple(pieces)
+    if not pieces:
+        raise ValueError("the convex decomposition gave no piece of positive volume")
 
     union = pieces[0] if len(pieces) == 1 else trimesh.boolean.union(pieces, engine=_ENGINE)
     union_volume = _volume(union)
@@ -629,6 +638,8 @@ def decompose_imprint(
         "num_pieces": len(pieces),
         "piece_vertex_counts": [len(p.vertices) for p in pieces],
         "raw_piece_vertex_counts": raw_vertex_counts,
+        "num_dropped_pieces": len(raw) - len(pieces),
+        "dropped_volume_m3": dropped_volume,
         "pieces_volume_m3": union_volume,
         "sum_piece_volumes_m3": float(sum(p.volume for p in pieces)),
         "volume_deviation": abs(union_volume - mesh_volume) / mesh_volume,

@@ -294,6 +294,29 @@ def test_decomposition_respects_bounds_and_matches_the_mesh(request, pair_name):
             assert f.max() < len(v) and len(v) <= spec.max_piece_vertices
 
 
+def test_simulation_geoms_compile_in_mujoco_with_the_pieces_mass(swept_pair):
+    import mujoco
+
+    density = 1000.0
+    for finger in swept_pair:
+        spec = mujoco.MjSpec()
+        body = spec.worldbody.add_body(name="finger")
+        body.add_freejoint()
+        for i, (v, f) in enumerate(im.simulation_geoms(finger)):
+            mesh = spec.add_mesh(name=f"piece{i}")
+            mesh.uservert = v.ravel().tolist()
+            mesh.userface = f.ravel().tolist()
+            body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"piece{i}", density=density)
+        model = spec.compile()
+        assert model.nmesh == len(finger.pieces)
+        assert model.mesh_vertnum.max() <= SWEPT.max_piece_vertices
+        # MuJoCo's mass of the pieces = density x (finger volume - missing + excess + overlaps)
+        np.testing.assert_allclose(
+            model.body_mass[1], density * finger.report["sum_piece_volumes_m3"], rtol=1e-5
+        )
+        np.testing.assert_allclose(model.body_mass[1], density * finger.mesh.volume, rtol=2e-3)
+
+
 @pytest.mark.parametrize("side", [0, 1])
 def test_pocket_fill_matches_monte_carlo(nominal_pair, part, side):
     """Fraction of the imprint (= the part inside the blank) occupied by pieces, sampled."""
