@@ -210,15 +210,40 @@ class VisionSpec:
 
 @dataclasses.dataclass(frozen=True)
 class OptimizeSpec:
-    """Joint CMA-ES optimization (owned by mjxgrip.optimize)."""
+    """Joint CMA-ES optimization (owned by mjxgrip.optimize).
+
+    The search runs over normalized parameters in [0, 1]^n. `population = 0` picks the CMA-ES
+    default 4 + floor(3 ln n). `bounds = "transform"` maps the unbounded CMA-ES samples into the box
+    through pycma's periodic linear-quadratic transform (identity on [0.05, 0.95]); `"none"` hands
+    the raw samples to the objective (unbounded problems, optimizer validation). The joint objective
+    (`mjxgrip.optimize.joint_objective`) is runtime_s / runtime_ref_s + penalty_weight * (shortfall
+    of the compensation rate + overstress + insanity) - margin_weight * surplus compensation.
+    """
 
     num_generations: int = 30
     population: int = 32
     seed: int = 0
+    sigma_init: float = 0.25  # initial CMA-ES step size, in normalized [0, 1] units
+    bounds: str = "transform"
+    runtime_ref_s: float = 0.1  # vision runtime that counts as 1.0 in the joint objective
+    penalty_weight: float = 1e4  # per unit of constraint violation (rate shortfall etc.)
+    margin_weight: float = 0.1  # tie-break reward per unit of compensation rate above target
+    checkpoint_every: int = 1  # generations between checkpoints; 0 = no checkpoints
 
     def __post_init__(self):
         _check_range("optimize", "num_generations", self.num_generations, 1, 100_000)
-        _check_range("optimize", "population", self.population, 2, 100_000)
+        _check_range("optimize", "population", self.population, 0, 100_000)
+        if self.population == 1:
+            raise ConfigError(
+                "optimize.population = 1 is out of range: allowed 0 (auto) or [2, 100000]"
+            )
+        _check_range("optimize", "seed", self.seed, 0, 2**32 - 1)
+        _check_range("optimize", "sigma_init", self.sigma_init, 1e-6, 1.0)
+        _check_choice("optimize", "bounds", self.bounds, ("transform", "none"))
+        _check_range("optimize", "runtime_ref_s", self.runtime_ref_s, 1e-9, 1e6)
+        _check_range("optimize", "penalty_weight", self.penalty_weight, 0.0, 1e12)
+        _check_range("optimize", "margin_weight", self.margin_weight, 0.0, 1e6)
+        _check_range("optimize", "checkpoint_every", self.checkpoint_every, 0, 100_000)
 
 
 @dataclasses.dataclass(frozen=True)
