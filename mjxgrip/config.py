@@ -96,8 +96,8 @@ class FingerSpec:
     wallangle2_deg: float = 45.0
     tcpoffset_mm: float = 4.0
     jawdist_mm: float = 0.0
-    stroke_mm: float = 60.0
-    force_n: float = 40.0
+    stroke_mm: float = 50.0
+    force_n: float = 20.0
 
     def __post_init__(self):
         _check_choice("finger", "cut", self.cut, ("flat", "v", "flat_v", "trapezoid"))
@@ -108,17 +108,23 @@ class SimSpec:
     """Physics and the grasp schedule (approach -> close -> lift -> hold)."""
 
     timestep_s: float = 0.002
-    iterations: int = 10
-    ls_iterations: int = 6
+    # Solver: 15 Newton iterations with 12 line-search steps are the fewest that kept all of 36
+    # hard perturbed grasps stable (10/6 blew up 1 in 8; 15/6 4 of 36). A lifted part creeps
+    # < 1 um over the hold with the elliptic cone even at impratio 1; impratio >= 4 diverged.
+    iterations: int = 15
+    ls_iterations: int = 12
     cone: str = "elliptic"
-    impratio: float = 10.0
-    friction_finger: float = 0.8  # finger <-> part sliding friction
+    impratio: float = 1.0
+    # finger <-> part sliding friction; V walls at 45 deg centre the part for friction < 1, and
+    # 0.8 gave the cleanest capture map (0.5 produced 10 of 63 solver blow-ups at first contact)
+    friction_finger: float = 0.8
     friction_table: float = 0.3  # part <-> table sliding friction
     approach_s: float = 0.08
     close_s: float = 0.3
     lift_s: float = 0.3
     hold_s: float = 0.2
     lift_mm: float = 30.0
+    close_speed_mm_s: float = 100.0  # jaw closing speed (motor force against joint damping)
     tip_clearance_mm: float = 1.0  # finger tip height above the table while grasping
 
     def __post_init__(self):
@@ -132,6 +138,7 @@ class SimSpec:
         for name in ("approach_s", "close_s", "lift_s", "hold_s"):
             _check_range("sim", name, getattr(self, name), 0.0, 10.0)
         _check_range("sim", "lift_mm", self.lift_mm, 1.0, 500.0)
+        _check_range("sim", "close_speed_mm_s", self.close_speed_mm_s, 1.0, 2000.0)
         _check_range("sim", "tip_clearance_mm", self.tip_clearance_mm, 0.0, 50.0)
 
 
@@ -200,12 +207,124 @@ class EngineSpec:
 
 @dataclasses.dataclass(frozen=True)
 class VisionSpec:
-    """Camera, synthetic scenes, templates and matcher (owned by mjxgrip.vision)."""
+    """Camera, synthetic scenes, templates, matcher and error model (owned by mjxgrip.vision).
+
+    Camera: pinhole, no distortion; `fx_px`..`cy_px` are OpenCV intrinsics (pixel centres at
+    integer coordinates). Its centre sits at (`camera_x_mm`, `camera_y_mm`, `camera_height_mm`)
+    in the table frame; with zero tilts and yaw it looks straight down with image columns along
+    table +x and image rows along table -y. Tilts rotate it about table x then y, yaw about z.
+    The light is a point at the camera centre plus the `light_*_mm` offset ("behind the camera").
+    Scene poses: x, y uniform in +-`pose_x_mm`, +-`pose_y_mm`; theta uniform over
+    [-theta_range_deg / 2, theta_range_deg / 2) (360 = all orientations, periodic).
+    Intensities are in image units [0, 1].
+    """
 
     theta_step_deg: float = 5.0
+    # camera
+    image_width_px: int = 640
+    image_height_px: int = 480
+    fx_px: float = 1000.0
+    fy_px: float = 1000.0
+    cx_px: float = 319.5
+    cy_px: float = 239.5
+    camera_x_mm: float = 0.0
+    camera_y_mm: float = 0.0
+    camera_height_mm: float = 300.0
+    camera_tilt_x_deg: float = 0.0
+    camera_tilt_y_deg: float = 0.0
+    camera_yaw_deg: float = 0.0
+    # scene
+    light_x_mm: float = -100.0  # light position relative to the camera centre
+    light_y_mm: float = -60.0
+    light_z_mm: float = 150.0
+    part_intensity: float = 0.8
+    shadow_strength: float = 0.5  # fraction of the background light the shadow removes
+    background: str = "fractal"  # "fractal" (new seeded texture per scene), "flat", "image"
+    background_path: str = ""  # grayscale image for background = "image" (resized to fit)
+    background_mean: float = 0.4
+    background_contrast: float = 0.12  # std of the fractal texture
+    texture_beta: float = 1.5  # power spectrum ~ 1 / f^beta between the two wavelengths
+    texture_min_wavelength_px: float = 3.0
+    texture_max_wavelength_px: float = 120.0
+    blur_sigma_px: float = 0.7  # Gaussian point spread of the optics
+    noise_std: float = 0.02  # pixel Gaussian noise
+    gain_std: float = 0.05  # per-scene Gaussian gain (multiplier 1 + N(0, gain_std))
+    offset_std: float = 0.03  # per-scene Gaussian offset
+    pose_x_mm: float = 10.0
+    pose_y_mm: float = 10.0
+    theta_range_deg: float = 360.0
+    # templates and matcher
+    mask: str = "disc"  # "disc" (one shared circular mask), "band" (silhouette + margin), "full"
+    template_margin_px: int = 3
+    search_margin_px: int = 2  # extra search window around the semi-known range
+    pyramid_levels: int = 2  # 0 = exhaustive full-resolution search only
+    num_candidates: int = 3  # angle peaks kept at the coarse level
+    fine_window_deg: float = 3.0  # fine level evaluates +-this around each coarse candidate
+    refine_steps: int = 0  # optax (Adam) continuous refinement steps after the parabola; 0 = off
+    refine_lr_px: float = 0.05  # Adam step, in pixels of motion at the part's rim
+    batch_size: int = 16  # images per matcher chunk (bounds memory)
+    # error model
+    num_scenes: int = 1000
+    error_steps_deg: tuple[float, ...] = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 15.0, 20.0)
+    gross_angle_deg: float = 10.0  # |angle error| above max(this, step) is a gross failure
+    gross_position_mm: float = 2.0
+    table_step_deg: float = 0.5  # fine angle grid of the optimizer's VisionTable
+    runtime_images: int = 8  # images timed per quantization (OpenCV and JAX)
+    seed: int = 0
 
     def __post_init__(self):
-        _check_range("vision", "theta_step_deg", self.theta_step_deg, 0.05, 90.0)
+        r = _check_range
+        r("vision", "theta_step_deg", self.theta_step_deg, 0.05, 90.0)
+        r("vision", "image_width_px", self.image_width_px, 16, 8192)
+        r("vision", "image_height_px", self.image_height_px, 16, 8192)
+        r("vision", "fx_px", self.fx_px, 1.0, 1e6)
+        r("vision", "fy_px", self.fy_px, 1.0, 1e6)
+        r("vision", "cx_px", self.cx_px, 0.0, float(self.image_width_px))
+        r("vision", "cy_px", self.cy_px, 0.0, float(self.image_height_px))
+        r("vision", "camera_x_mm", self.camera_x_mm, -1e5, 1e5)
+        r("vision", "camera_y_mm", self.camera_y_mm, -1e5, 1e5)
+        r("vision", "camera_height_mm", self.camera_height_mm, 1.0, 1e5)
+        r("vision", "camera_tilt_x_deg", self.camera_tilt_x_deg, -80.0, 80.0)
+        r("vision", "camera_tilt_y_deg", self.camera_tilt_y_deg, -80.0, 80.0)
+        r("vision", "camera_yaw_deg", self.camera_yaw_deg, -180.0, 180.0)
+        for name in ("light_x_mm", "light_y_mm", "light_z_mm"):
+            r("vision", name, getattr(self, name), -1e5, 1e5)
+        r("vision", "part_intensity", self.part_intensity, 0.0, 1.0)
+        r("vision", "shadow_strength", self.shadow_strength, 0.0, 1.0)
+        _check_choice("vision", "background", self.background, ("fractal", "flat", "image"))
+        if self.background == "image" and not self.background_path:
+            raise ConfigError("vision.background_path is empty: background = 'image' needs a file")
+        r("vision", "background_mean", self.background_mean, 0.0, 1.0)
+        r("vision", "background_contrast", self.background_contrast, 0.0, 0.5)
+        r("vision", "texture_beta", self.texture_beta, 0.0, 4.0)
+        r("vision", "texture_min_wavelength_px", self.texture_min_wavelength_px, 2.0, 1e4)
+        r("vision", "texture_max_wavelength_px", self.texture_max_wavelength_px,
+          self.texture_min_wavelength_px, 1e5)
+        r("vision", "blur_sigma_px", self.blur_sigma_px, 0.0, 10.0)
+        r("vision", "noise_std", self.noise_std, 0.0, 0.5)
+        r("vision", "gain_std", self.gain_std, 0.0, 0.5)
+        r("vision", "offset_std", self.offset_std, 0.0, 0.5)
+        r("vision", "pose_x_mm", self.pose_x_mm, 0.0, 1000.0)
+        r("vision", "pose_y_mm", self.pose_y_mm, 0.0, 1000.0)
+        r("vision", "theta_range_deg", self.theta_range_deg, 0.0, 360.0)
+        _check_choice("vision", "mask", self.mask, ("disc", "band", "full"))
+        r("vision", "template_margin_px", self.template_margin_px, 0, 100)
+        r("vision", "search_margin_px", self.search_margin_px, 0, 1000)
+        r("vision", "pyramid_levels", self.pyramid_levels, 0, 4)
+        r("vision", "num_candidates", self.num_candidates, 1, 32)
+        r("vision", "fine_window_deg", self.fine_window_deg, 0.0, 90.0)
+        r("vision", "refine_steps", self.refine_steps, 0, 10_000)
+        r("vision", "refine_lr_px", self.refine_lr_px, 1e-6, 10.0)
+        r("vision", "batch_size", self.batch_size, 1, 4096)
+        r("vision", "num_scenes", self.num_scenes, 1, 10_000_000)
+        if not self.error_steps_deg:
+            raise ConfigError("vision.error_steps_deg is empty: give at least one step in degrees")
+        for i, step in enumerate(self.error_steps_deg):
+            r("vision", f"error_steps_deg[{i}]", step, 0.05, 90.0)
+        r("vision", "gross_angle_deg", self.gross_angle_deg, 0.0, 180.0)
+        r("vision", "gross_position_mm", self.gross_position_mm, 0.0, 1000.0)
+        r("vision", "table_step_deg", self.table_step_deg, 0.05, 5.0)
+        r("vision", "runtime_images", self.runtime_images, 1, 100_000)
 
 
 @dataclasses.dataclass(frozen=True)

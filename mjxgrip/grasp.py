@@ -1,0 +1,503 @@
+"""Grasp evaluation: perturbations, rollouts on two engines, outcomes and alignment metrics.
+
+A rollout runs approach -> close -> lift -> hold on one finger design with the part displaced from
+its nominal pose by a perturbation (dx_m, dy_m, dtheta_rad): dx along the closing axis, dy lateral,
+dtheta a turn about the vertical through the part origin.
+
+Engines, one meaning:
+- MJX (`simulate_mjx`): pure JAX, vmapped over designs x perturbations, jit by the caller; the
+  fast path on a GPU.
+- C MuJoCo (`simulate_c`): `mujoco.rollout` on all CPU cores; the CPU engine and the oracle.
+Both consume the same initial states and the same open-loop control table and return the same
+`Snapshots`, so outcomes (`classify`) and metrics are computed by one shared jnp code path.
+
+Shapes: D designs, P perturbations, T steps. Units: SI (m, rad, s).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import os
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from mjxgrip import geometry, scene as scene_lib
+from mjxgrip.config import ConfigError, PerturbSpec, TaskSpec
+
+__all__ = [
+    "Status",
+    "Snapshots",
+    "Outcomes",
+    "AlignMetrics",
+    "grid_perturbations",
+    "sample_perturbations",
+    "control_schedule",
+    "initial_qpos",
+    "simulate_c",
+    "simulate_mjx",
+    "classify",
+    "alignment_metrics",
+    "capability_box",
+    "phase_steps",
+]
+
+
+class Status(enum.IntEnum):
+    """Outcome classes of one rollout."""
+
+    SUCCESS = 0  # lifted and held
+    SLIPPED = 1  # lifted, but moved in the hand during the hold
+    DROPPED = 2  # the jaws closed on the part, but it was not lifted
+    MISSED = 3  # the jaws closed fully without the part between them
+    SIM_FAILURE = 4  # NaN, blow-up, or the part far from the hand
+
+
+class Snapshots(NamedTuple):
+    """States an engine reports per rollout (leading shape (..., ))."""
+
+    qpos_close: jax.Array  # (..., nq) at the end of the close phase
+    qpos_lift: jax.Array  # (..., nq) at the end of the lift
+    qpos_hold: jax.Array  # (..., nq) at the end of the hold
+    qvel_hold: jax.Array  # (..., nv) at the end of the hold
+    time_hold: jax.Array  # (...,) simulated time at the end; C MuJoCo resets an unstable
+    # simulation to t = 0, so a short time flags a blow-up there
+
+
+class Outcomes(NamedTuple):
+    """Per-rollout results (leading shape (..., ))."""
+
+    status: jax.Array  # int32 Status
+    error: jax.Array  # (..., 3) in-hand pose error [dx_m, dy_m, dtheta_rad] vs the nominal grasp
+    tilt_rad: jax.Array  # in-hand tilt change vs the nominal grasp
+    aligned: jax.Array  # bool: success and within the AlignSpec tolerances
+    in_hand: jax.Array  # (..., 3) final in-hand pose [x_m, y_m, yaw_rad]
+
+
+class AlignMetrics(NamedTuple):
+    """Per-design quality indices over a perturbation set."""
+
+    success_rate: jax.Array
+    alignment_rate: jax.Array
+    variance_alignment: jax.Array  # A = mean(max(0, 1 - sigma/sigma_exp)) over pos and ang
+    sigma_pos_m: jax.Array
+    sigma_ang_rad: jax.Array
+
+
+# ---------------------------------------------------------------------------------------------
+# Perturbations
+
+
+def _grid_axes(spec: PerturbSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ax = lambda lo, hi, n, s: np.linspace(lo, hi, int(n)) * s  # noqa: E731
+    return (
+        ax(*spec.x_mm, 1e-3),
+        ax(*spec.y_mm, 1e-3),
+        ax(*spec.theta_deg, math.pi / 180),
+    )
+
+
+def grid_perturbations(spec: PerturbSpec) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """The regular perturbation grid.
+
+    Returns:
+      (perturbations (nx*ny*nt, 3) float32 [dx_m, dy_m, dtheta_rad] in C order over (x, y, theta),
+      grid shape (nx, ny, nt)).
+    """
+    xs, ys, ts = _grid_axes(spec)
+    grid = np.stack(np.meshgrid(xs, ys, ts, indexing="ij"), axis=-1).reshape(-1, 3)
+    return grid.astype(np.float32), (len(xs), len(ys), len(ts))
+
+
+def sample_perturbations(key: jax.Array, spec: PerturbSpec, num: int) -> jax.Array:
+    """`num` perturbations uniform in +-sigma per axis; sample i is the same at any `num`.
+
+    Returns:
+      (num, 3) float32 [dx_m, dy_m, dtheta_rad].
+    """
+    sigma = jnp.array(
+        [spec.sigma_x_mm * 1e-3, spec.sigma_y_mm * 1e-3, math.radians(spec.sigma_theta_deg)],
+        jnp.float32,
+    )
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(num))
+    u = jax.vmap(lambda k: jax.random.uniform(k, (3,), jnp.float32, -1.0, 1.0))(keys)
+    return u * sigma
+
+
+# ---------------------------------------------------------------------------------------------
+# Schedule and initial state
+
+
+def phase_steps(task: TaskSpec) -> tuple[int, int, int, int]:
+    """Steps of approach, close, lift and hold."""
+    dt = task.sim.timestep_s
+    n = lambda s: max(1, int(round(s / dt)))  # noqa: E731
+    return n(task.sim.approach_s), n(task.sim.close_s), n(task.sim.lift_s), n(task.sim.hold_s)
+
+
+def control_schedule(task: TaskSpec) -> np.ndarray:
+    """The open-loop control table, (T, nu) float32, columns [lift target m, left, right motor].
+
+    Approach: the hand descends from APPROACH_HEIGHT_M to its grasp height, jaws idle. Close: both
+    motors at full force (a saturating command clamped to `force` newtons by the per-design force
+    range; the speed is bounded by the joint damping). Lift: a smooth
+    (cosine) ramp of the lift target to `lift_mm`. Hold: everything held.
+    """
+    na, nc, nl, nh = phase_steps(task)
+    lift = task.sim.lift_mm * 1e-3
+    h0 = scene_lib.APPROACH_HEIGHT_M
+    approach = np.linspace(h0, 0.0, na)
+    ramp = 0.5 - 0.5 * np.cos(np.linspace(0.0, math.pi, nl))
+    z = np.concatenate([approach, np.zeros(nc), lift * ramp, np.full(nh, lift)])
+    motor = np.concatenate([np.zeros(na), np.full(nc + nl + nh, scene_lib.MOTOR_SATURATE)])
+    return np.stack([z, motor, motor], axis=-1).astype(np.float32)
+
+
+def initial_qpos(scene: scene_lib.Scene, perturbations: jax.Array) -> jax.Array:
+    """Initial qpos for each perturbation, (P, nq): part displaced, hand at approach height."""
+    p = jnp.asarray(perturbations, jnp.float32)
+    base = jnp.asarray(scene.model.qpos0, jnp.float32)
+    half = p[:, 2] / 2
+    quat = jnp.stack([jnp.cos(half), jnp.zeros_like(half), jnp.zeros_like(half), jnp.sin(half)], -1)
+    pos = jnp.stack([p[:, 0], p[:, 1], jnp.full_like(half, scene.part_rest_z_m)], -1)
+    a = scene.part_qpos_adr
+    q = jnp.broadcast_to(base, (p.shape[0], base.shape[0]))
+    q = q.at[:, a : a + 3].set(pos).at[:, a + 3 : a + 7].set(quat)
+    return q.at[:, scene.lift_qpos_adr].set(scene_lib.APPROACH_HEIGHT_M)
+
+
+# ---------------------------------------------------------------------------------------------
+# Engines
+
+
+def _phase_ends(task: TaskSpec) -> tuple[int, int, int]:
+    na, nc, nl, nh = phase_steps(task)
+    return na + nc - 1, na + nc + nl - 1, na + nc + nl + nh - 1
+
+
+def simulate_c(
+    scene: scene_lib.Scene,
+    task: TaskSpec,
+    params: geometry.FingerParams,
+    perturbations: np.ndarray,
+    *,
+    num_threads: int = 0,
+    chunk: int = 1024,
+    progress: Callable[[int], None] | None = None,
+) -> Snapshots:
+    """C MuJoCo engine: `mujoco.rollout` over designs x perturbations on all CPU cores.
+
+    Args:
+      scene: the Scene.
+      task: the task (schedule, solver settings).
+      params: FingerParams with leading axis (D,) (host arrays).
+      perturbations: (P, 3) or (D, P, 3) [dx_m, dy_m, dtheta_rad].
+      num_threads: threads; 0 = all cores.
+      chunk: rollouts per `mujoco.rollout` call (bounds the state buffer's memory).
+      progress: called with the number of rollouts finished after each chunk.
+
+    Returns:
+      Snapshots with leading shape (D, P), numpy float64.
+    """
+    from mujoco import rollout
+
+    params = jax.tree_util.tree_map(np.asarray, params)
+    num_designs = int(np.shape(params.length)[0])
+    perts = np.asarray(perturbations, np.float64)
+    if perts.ndim == 2:
+        perts = np.broadcast_to(perts, (num_designs,) + perts.shape)
+    num_perts = perts.shape[1]
+    models = [
+        scene_lib.apply_design_c(scene, jax.tree_util.tree_map(lambda x, i=i: x[i], params))
+        for i in range(num_designs)
+    ]
+    nthread = num_threads or os.cpu_count() or 1
+    m0 = scene.model
+    datas = [mujoco.MjData(m0) for _ in range(nthread)]
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    nstate = mujoco.mj_stateSize(m0, spec)
+    qpos_off = mujoco.mj_stateSize(m0, mujoco.mjtState.mjSTATE_TIME)
+    qvel_off = qpos_off + m0.nq
+    qpos0 = np.asarray(initial_qpos(scene, perts.reshape(-1, 3)), np.float64)
+    d = datas[0]
+    init = np.empty((qpos0.shape[0], nstate))
+    for i, q in enumerate(qpos0):
+        mujoco.mj_resetData(m0, d)
+        d.qpos[:] = q
+        mujoco.mj_getState(m0, d, init[i], spec)
+    ctrl = control_schedule(task).astype(np.float64)[None]
+    ends = _phase_ends(task)
+    total = num_designs * num_perts
+    out = np.empty((total, 3, m0.nq))
+    qvel = np.empty((total, m0.nv))
+    times = np.empty(total)
+    for start in range(0, total, chunk):
+        stop = min(total, start + chunk)
+        mlist = [models[i // num_perts] for i in range(start, stop)]
+        state, _ = rollout.rollout(mlist, datas, init[start:stop], ctrl, persistent_pool=True)
+        for k, e in enumerate(ends):
+            out[start:stop, k] = state[:, e, qpos_off : qpos_off + m0.nq]
+        qvel[start:stop] = state[:, ends[-1], qvel_off : qvel_off + m0.nv]
+        times[start:stop] = state[:, ends[-1], 0]
+        if progress is not None:
+            progress(stop - start)
+    shape = (num_designs, num_perts)
+    return Snapshots(
+        qpos_close=out[:, 0].reshape(shape + (-1,)),
+        qpos_lift=out[:, 1].reshape(shape + (-1,)),
+        qpos_hold=out[:, 2].reshape(shape + (-1,)),
+        qvel_hold=qvel.reshape(shape + (-1,)),
+        time_hold=times.reshape(shape),
+    )
+
+
+def simulate_mjx(
+    mx: Any,
+    in_axes: Any,
+    scene: scene_lib.Scene,
+    task: TaskSpec,
+    perturbations: jax.Array,
+) -> Snapshots:
+    """MJX engine: pure function; vmapped over designs (model axis) x perturbations.
+
+    Args:
+      mx: a design-batched mjx.Model (`scene.apply_designs_mjx`), batch axis (D,).
+      in_axes: its in_axes pytree.
+      scene: the Scene (static indices).
+      task: the task (static: schedule and phases).
+      perturbations: (P, 3) shared by all designs, or (D, P, 3).
+
+    Returns:
+      Snapshots with leading shape (D, P), float32. Jit at the caller.
+    """
+    from mujoco import mjx
+
+    ctrl = jnp.asarray(control_schedule(task))
+    na, nc, nl, nh = phase_steps(task)
+    bounds = np.cumsum([0, na + nc, nl, nh])
+    perts = jnp.asarray(perturbations, jnp.float32)
+
+    def one(m, qpos0):
+        d = mjx.make_data(m).replace(qpos=qpos0)
+
+        def step(d, u):
+            return mjx.step(m, d.replace(ctrl=u)), None
+
+        snaps = []
+        for k in range(3):
+            with jax.named_scope(("close", "lift", "hold")[k]):
+                d, _ = jax.lax.scan(step, d, ctrl[bounds[k] : bounds[k + 1]])
+            snaps.append(d.qpos)
+        return Snapshots(snaps[0], snaps[1], snaps[2], d.qvel, d.time)
+
+    def per_design(m, p):
+        q0 = initial_qpos(scene, p)
+        return jax.vmap(one, in_axes=(None, 0))(m, q0)
+
+    pert_axis = 0 if perts.ndim == 3 else None
+    with jax.named_scope("rollout"):
+        return jax.vmap(per_design, in_axes=(in_axes, pert_axis))(mx, perts)
+
+
+# ---------------------------------------------------------------------------------------------
+# Outcomes and metrics
+
+
+def _yaw(quat: jax.Array) -> jax.Array:
+    w, x, y, z = (quat[..., i] for i in range(4))
+    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _tilt(quat: jax.Array) -> jax.Array:
+    x, y = quat[..., 1], quat[..., 2]
+    return jnp.arccos(jnp.clip(1 - 2 * (x * x + y * y), -1.0, 1.0))
+
+
+def _wrap(a: jax.Array) -> jax.Array:
+    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+
+
+def _in_hand(scene: scene_lib.Scene, task: TaskSpec, qpos: jax.Array) -> jax.Array:
+    a = scene.part_qpos_adr
+    pos, quat = qpos[..., a : a + 3], qpos[..., a + 3 : a + 7]
+    hand_z = task.sim.tip_clearance_mm * 1e-3 + qpos[..., scene.lift_qpos_adr]
+    return jnp.stack([pos[..., 0], pos[..., 1], _yaw(quat), pos[..., 2] - hand_z], -1)
+
+
+def classify(
+    scene: scene_lib.Scene,
+    task: TaskSpec,
+    snaps: Snapshots,
+    stroke: jax.Array,
+    nominal: int | None = 0,
+) -> Outcomes:
+    """Outcome of each rollout from engine snapshots (pure jnp; numpy inputs work too).
+
+    Args:
+      scene, task: the scene and task.
+      snaps: Snapshots with leading shape (D, P).
+      stroke: (D,) finger stroke in metres (a fully closed jaw has moved stroke/2).
+      nominal: index along P of the unperturbed grasp whose in-hand pose is the *expected* one;
+        None compares against the hand centre with zero yaw instead.
+
+    Returns:
+      Outcomes with leading shape (D, P).
+    """
+    qpos_c, qpos_l, qpos_h = (jnp.asarray(x, jnp.float32) for x in snaps[:3])
+    qvel_h = jnp.asarray(snaps.qvel_hold, jnp.float32)
+    a = scene.part_qpos_adr
+    lift = task.sim.lift_mm * 1e-3
+    finite = jnp.all(jnp.isfinite(qpos_h), -1) & jnp.all(jnp.isfinite(qvel_h), -1)
+    finite &= jnp.all(jnp.isfinite(qpos_c), -1) & jnp.all(jnp.isfinite(qpos_l), -1)
+    part_h = jnp.where(jnp.isfinite(qpos_h[..., a : a + 3]), qpos_h[..., a : a + 3], 1e3)
+    pose_l = _in_hand(scene, task, qpos_l)
+    pose_h = _in_hand(scene, task, qpos_h)
+    expected_t = _phase_ends(task)[-1] * task.sim.timestep_s + task.sim.timestep_s
+    blowup = jnp.abs(jnp.asarray(snaps.time_hold, jnp.float32) - expected_t) > 0.5 * task.sim.timestep_s
+    blowup |= jnp.max(jnp.abs(jnp.where(jnp.isfinite(qvel_h), qvel_h, 1e3)), -1) > 5.0
+    blowup |= jnp.linalg.norm(part_h[..., :2], axis=-1) > 0.2
+    blowup |= pose_h[..., 3] > 0.05  # the part above the hand: launched
+    lifted = part_h[..., 2] - scene.part_rest_z_m > 0.5 * lift
+    jaw = qpos_c[..., scene.finger_qpos_adr[0]]
+    blocked = jaw < jnp.asarray(stroke, jnp.float32)[..., None] / 2 - 5e-4
+    slip = jnp.abs(pose_h[..., :2] - pose_l[..., :2]).max(-1) > 0.5e-3
+    slip |= jnp.abs(_wrap(pose_h[..., 2] - pose_l[..., 2])) > math.radians(1.0)
+    status = jnp.where(
+        ~finite | blowup,
+        Status.SIM_FAILURE,
+        jnp.where(
+            lifted,
+            jnp.where(slip, Status.SLIPPED, Status.SUCCESS),
+            jnp.where(blocked, Status.DROPPED, Status.MISSED),
+        ),
+    ).astype(jnp.int32)
+    quat_h = qpos_h[..., a + 3 : a + 7]
+    in_hand = pose_h[..., :3]
+    tilt = _tilt(quat_h)
+    if nominal is None:
+        ref = jnp.zeros_like(in_hand)
+        ref_tilt = jnp.zeros_like(tilt)
+        ref_ok = jnp.ones(status.shape[:-1], bool)
+    else:
+        ref = in_hand[..., nominal : nominal + 1, :]
+        ref_tilt = tilt[..., nominal : nominal + 1]
+        ref_ok = status[..., nominal] == Status.SUCCESS
+    err = in_hand - ref
+    err = err.at[..., 2].set(_wrap(err[..., 2]))
+    tilt_err = jnp.abs(tilt - ref_tilt)
+    al = task.align
+    tol = jnp.array([al.tol_x_mm * 1e-3, al.tol_y_mm * 1e-3, math.radians(al.tol_theta_deg)])
+    within = jnp.all(jnp.abs(err) <= tol, -1) & (tilt_err <= tol[2])
+    aligned = (status == Status.SUCCESS) & within & ref_ok[..., None]
+    err = jnp.where(finite[..., None], err, jnp.nan)
+    return Outcomes(status, err, tilt_err, aligned, in_hand)
+
+
+def alignment_metrics(
+    outcomes: Outcomes, perturbations: jax.Array, mask: jax.Array | None = None
+) -> AlignMetrics:
+    """Success and alignment rates and the variance-alignment index per design.
+
+    sigma_pos / sigma_ang: per-axis std of the final in-hand position (mean of x, y) / yaw over
+    successful grasps; sigma_exp: the std of the input perturbations on the same axes (for a
+    uniform input of half-width s this is 2s/sqrt(12), the BACKGROUND.md formula).
+
+    Args:
+      outcomes: Outcomes with leading shape (D, P).
+      perturbations: (P, 3) or (D, P, 3).
+      mask: optional (D, P) or (P,) bool of rollouts to count (e.g. excluding the nominal one).
+    """
+    ok = outcomes.status == Status.SUCCESS
+    valid = jnp.ones_like(ok) if mask is None else jnp.broadcast_to(mask, ok.shape)
+    n = jnp.maximum(valid.sum(-1), 1)
+    success = (ok & valid).sum(-1) / n
+    aligned = (outcomes.aligned & valid).sum(-1) / n
+    w = (ok & valid).astype(jnp.float32)
+    nw = jnp.maximum(w.sum(-1, keepdims=True), 1.0)
+    x = jnp.where(w[..., None] > 0, outcomes.in_hand, 0.0)
+    mean = (x * w[..., None]).sum(-2, keepdims=True) / nw[..., None]
+    dev = jnp.where(w[..., None] > 0, outcomes.in_hand - mean, 0.0)
+    dev = dev.at[..., 2].set(_wrap(dev[..., 2]))
+    std = jnp.sqrt((dev**2 * w[..., None]).sum(-2) / nw)
+    p = jnp.broadcast_to(jnp.asarray(perturbations, jnp.float32), outcomes.in_hand.shape)
+    vmask = valid[..., None].astype(jnp.float32)
+    pm = (p * vmask).sum(-2, keepdims=True) / n[..., None, None]
+    pstd = jnp.sqrt((((p - pm) * vmask) ** 2).sum(-2) / n[..., None])
+    sig_pos = std[..., :2].mean(-1)
+    sig_ang = std[..., 2]
+    exp_pos = jnp.maximum(pstd[..., :2].mean(-1), 1e-9)
+    exp_ang = jnp.maximum(pstd[..., 2], 1e-9)
+    idx = 0.5 * (jnp.maximum(0.0, 1 - sig_pos / exp_pos) + jnp.maximum(0.0, 1 - sig_ang / exp_ang))
+    idx = jnp.where(w.sum(-1) > 1, idx, 0.0)
+    return AlignMetrics(success, aligned, idx, sig_pos, sig_ang)
+
+
+def capability_box(aligned_grid: jax.Array, spec: PerturbSpec) -> jax.Array:
+    """Largest centred box of the perturbation grid inside which every grasp ends aligned.
+
+    Every box symmetric about the grid centre, (2a+1) x (2b+1) x (2c+1) cells, is checked with a
+    summed-volume table (pure jnp, batched over leading axes); its half-widths count each cell's
+    own half-step, so the centre cell alone is +-step/2. "Largest" maximizes the box volume
+    normalized by the grid's ranges. No aligned centre -> all zeros.
+
+    Args:
+      aligned_grid: (..., nx, ny, nt) bool.
+      spec: the PerturbSpec of the grid (symmetric, odd steps).
+
+    Returns:
+      (..., 3) half-widths [dx_m, dy_m, dtheta_rad].
+    """
+    xs, ys, ts = _grid_axes(spec)
+    g = jnp.asarray(aligned_grid)
+    shape = g.shape[-3:]
+    bad = (~g).astype(jnp.int32)
+    s = jnp.cumsum(jnp.cumsum(jnp.cumsum(bad, -1), -2), -3)
+    s = jnp.pad(s, [(0, 0)] * (g.ndim - 3) + [(1, 0), (1, 0), (1, 0)])
+    cx, cy, ct = (n // 2 for n in shape)
+    a = jnp.arange(cx + 1)[:, None, None]
+    b = jnp.arange(cy + 1)[None, :, None]
+    c = jnp.arange(ct + 1)[None, None, :]
+    x0, x1, y0, y1, t0, t1 = cx - a, cx + a + 1, cy - b, cy + b + 1, ct - c, ct + c + 1
+
+    def at(i, j, k):
+        return s[..., i, j, k]
+
+    count = (
+        at(x1, y1, t1) - at(x0, y1, t1) - at(x1, y0, t1) - at(x1, y1, t0)
+        + at(x0, y0, t1) + at(x0, y1, t0) + at(x1, y0, t0) - at(x0, y0, t0)
+    )
+    step = lambda v: (v[1] - v[0]) if len(v) > 1 else 0.0  # noqa: E731
+    hx = (a + 0.5) * step(xs)
+    hy = (b + 0.5) * step(ys)
+    ht = (c + 0.5) * step(ts)
+    rng = lambda v: max(float(v[-1] - v[0]), 1e-12)  # noqa: E731
+    vol = jnp.broadcast_to(
+        (jnp.maximum(hx, 1e-12) / rng(xs)) * (jnp.maximum(hy, 1e-12) / rng(ys))
+        * (jnp.maximum(ht, 1e-12) / rng(ts)),
+        count.shape,
+    )
+    vol = jnp.where(count == 0, vol, -1.0)
+    flat = vol.reshape(vol.shape[:-3] + (-1,))
+    best = jnp.argmax(flat, -1)
+    ia, ib, ic = jnp.unravel_index(best, (cx + 1, cy + 1, ct + 1))
+    ok = jnp.take_along_axis(flat, best[..., None], -1)[..., 0] > 0
+    out = jnp.stack(
+        [(ia + 0.5) * step(xs), (ib + 0.5) * step(ys), (ic + 0.5) * step(ts)], -1
+    ).astype(jnp.float32)
+    return jnp.where(ok[..., None], out, 0.0)
+
+
+def check_grid_centred(spec: PerturbSpec) -> None:
+    """The capability box needs a grid centred on the nominal grasp (symmetric, odd steps)."""
+    for name in ("x_mm", "y_mm", "theta_deg"):
+        lo, hi, n = getattr(spec, name)
+        if not (abs(lo + hi) < 1e-9 and int(n) % 2 == 1):
+            raise ConfigError(
+                f"perturb.{name} = {[lo, hi, n]!r}: the grid must be centred on the nominal grasp "
+                "(min = -max and an odd number of steps)"
+            )
