@@ -637,6 +637,8 @@ def load_checkpoint(
             )
         out = []
         for i, (name, t) in enumerate(zip(t_names, t_leaves, strict=True)):
+            if f"{prefix}_{i:03d}" not in arrays:
+                raise ValueError(f"checkpoint {path}: {prefix}{name} is missing")
             v = arrays[f"{prefix}_{i:03d}"]
             want = (*lead, *np.shape(t))
             if v.shape != want or v.dtype != np.dtype(t.dtype):
@@ -707,12 +709,20 @@ def _jsonable(x):
     return x
 
 
+def _path_name(path) -> str:
+    parts = []
+    for k in path:
+        for attr in ("key", "name", "idx"):  # DictKey, GetAttrKey, SequenceKey
+            if hasattr(k, attr):
+                parts.append(str(getattr(k, attr)))
+                break
+    return ".".join(parts)
+
+
 def _aux_dict(aux) -> dict[str, np.ndarray]:
-    if isinstance(aux, dict):
-        return {str(k): np.asarray(v) for k, v in aux.items() if not isinstance(v, dict)}
-    if hasattr(aux, "_asdict"):
-        return {k: np.asarray(v) for k, v in aux._asdict().items()}
-    return {}
+    """Flat `{dotted name: host array}` view of an aux pytree (dict, NamedTuple, dataclass)."""
+    flat = jax.tree_util.tree_flatten_with_path(aux)[0]
+    return {_path_name(p): np.asarray(v) for p, v in flat}
 
 
 def _run_meta(task: TaskSpec, x0: np.ndarray, param_names) -> dict[str, Any]:
@@ -746,11 +756,12 @@ def _pareto_entries(history, target_rate) -> tuple[list[dict[str, Any]], dict[st
             valid &= ok(np.concatenate([a[name].reshape(-1).astype(np.float64) for a in aux]))
     units = np.concatenate([r.unit_params for r in history])
     gens = np.concatenate([np.full(r.fitness.shape, int(r.generation)) for r in history])
+    cands = np.concatenate([np.arange(r.fitness.shape[0]) for r in history])
     front = pareto_front(runtime, margin, valid=valid)
     entries = [
         {
             "generation": int(gens[i]),
-            "candidate": int(i - int(gens[i]) * history[0].fitness.shape[0]),
+            "candidate": int(cands[i]),
             "runtime_s": float(runtime[i]),
             "compensation_margin": float(margin[i]),
             "unit_params": units[i].tolist(),

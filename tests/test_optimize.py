@@ -102,22 +102,30 @@ def test_bound_transform_inverse_and_slope():
 
 def test_bounded_search_reaches_the_box_optimum():
     spec = OptimizeSpec(population=8, sigma_init=0.25)
-    centers = jnp.array([[0.4, 0.6, 0.3], [1.3, -0.2, 0.5]])  # interior; corner (1, 0, 0.5)
+    # interior optimum; corner optimum (1, 0, 0.5); pure noise (the mean random-walks far away)
+    centers = jnp.array([[0.4, 0.6, 0.3], [1.3, -0.2, 0.5], [0.5, 0.5, 0.5]])
+    signal = jnp.array([1.0, 1.0, 0.0])
     key = jax.random.key(1)
 
-    def run(center):
-        objective = lambda k, u: jnp.sum((u - center) ** 2, axis=-1)
+    def run(center, w):
+        def objective(k, u):
+            noise = jax.random.uniform(k, (u.shape[0],))
+            return w * jnp.sum((u - center) ** 2, axis=-1) + (1.0 - w) * noise
+
         state = mo.init_state(key, jnp.full((3,), 0.5), spec=spec)
         return mo.run_generations(key, state, objective=objective, spec=spec, num_generations=120)
 
-    state, hist = jax.jit(jax.vmap(run))(centers)
+    state, hist = jax.jit(jax.vmap(run))(centers, signal)
     units = np.asarray(hist.unit_params)
     assert units.min() >= 0.0 and units.max() <= 1.0  # every candidate is feasible
-    np.testing.assert_allclose(np.asarray(state.best_unit), np.clip(centers, 0, 1), atol=1e-3)
+    best = np.asarray(state.best_unit)[:2]
+    np.testing.assert_allclose(best, np.clip(centers[:2], 0, 1), atol=1e-3)
     assert float(state.best_fitness[0]) < 1e-8  # interior: as if unbounded
-    # the genotype mean stays in the transform's base period [-0.6, 1.6)
+    # the genotype mean is shifted back into the transform's base period [-0.6, 1.6) (without
+    # the shift the pure-noise run's mean reaches 7.8 here)
     mean = np.asarray(state.es.mean)
     assert mean.min() >= -0.6 and mean.max() < 1.6
+    assert float(state.es.std[2]) > 1.0  # the noise run did wander (sigma grew)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -269,7 +277,7 @@ def test_matches_pycma(name, our_evals):
     # over the runs that reach the target, ours over all runs (which all reach it, see above).
     assert len(ref) >= SEEDS - 1, ref
     ratio = np.median(evals) / np.median(ref)
-    print(f"\n{name}: ours median {np.median(evals)}, pycma median {np.median(ref)}, ratio {ratio:.3f}")
+    print(f"\n{name}: median evals ours {np.median(evals)}, pycma {np.median(ref)}: {ratio:.3f}")
     assert ratio <= 1.3, (name, sorted(evals.tolist()), sorted(ref), ratio)
 
 
