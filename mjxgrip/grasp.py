@@ -278,21 +278,24 @@ def simulate_mjx(
     from mujoco import mjx
 
     ctrl = jnp.asarray(control_schedule(task))
-    na, nc, nl, nh = phase_steps(task)
-    bounds = np.cumsum([0, na + nc, nl, nh])
+    ends = jnp.asarray(_phase_ends(task), jnp.int32)
     perts = jnp.asarray(perturbations, jnp.float32)
 
     def one(m, qpos0):
         d = mjx.make_data(m).replace(qpos=qpos0)
+        snaps0 = jnp.zeros((3,) + qpos0.shape, qpos0.dtype)
 
-        def step(d, u):
-            return mjx.step(m, d.replace(ctrl=u)), None
+        # One scan over the whole schedule (one compiled step); the phase-end states are kept in
+        # the carry rather than stacked per step, so memory stays O(batch).
+        def step(carry, xs):
+            d, snaps = carry
+            t, u = xs
+            d = mjx.step(m, d.replace(ctrl=u))
+            snaps = jnp.where((t == ends)[:, None], d.qpos[None], snaps)
+            return (d, snaps), None
 
-        snaps = []
-        for k in range(3):
-            with jax.named_scope(("close", "lift", "hold")[k]):
-                d, _ = jax.lax.scan(step, d, ctrl[bounds[k] : bounds[k + 1]])
-            snaps.append(d.qpos)
+        steps = jnp.arange(ctrl.shape[0], dtype=jnp.int32)
+        (d, snaps), _ = jax.lax.scan(step, (d, snaps0), (steps, ctrl))
         return Snapshots(snaps[0], snaps[1], snaps[2], d.qvel, d.time)
 
     def per_design(m, p):

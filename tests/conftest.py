@@ -1,0 +1,33 @@
+"""Shared test setup: CPU JAX, markers, and compiled scenes shared per session."""
+
+from __future__ import annotations
+
+import os
+
+# CPU unless asked to test on the GPU (MJXGRIP_TEST_GPU=1 on a GPU machine).
+if os.environ.get("MJXGRIP_TEST_GPU") != "1":
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import pytest  # noqa: E402
+
+
+def _has_gpu() -> bool:
+    try:
+        import jax
+
+        return any(d.platform == "gpu" for d in jax.devices())
+    except Exception:  # pragma: no cover
+        return False
+
+
+def pytest_collection_modifyitems(config, items):
+    run_slow = os.environ.get("MJXGRIP_SLOW") == "1" or os.environ.get("CI") != "true"
+    gpu = None
+    for item in items:
+        if "slow" in item.keywords and not run_slow:
+            item.add_marker(pytest.mark.skip(reason="slow test: set MJXGRIP_SLOW=1 to run in CI"))
+        if "gpu" in item.keywords:
+            if gpu is None:
+                gpu = _has_gpu()
+            if not gpu:
+                item.add_marker(pytest.mark.skip(reason="needs a GPU"))

@@ -1,0 +1,117 @@
+"""MJX engine: contract tests (one compile per spec, determinism) and agreement with C MuJoCo.
+
+MJX on CPU is ~50-100x slower than C MuJoCo, so the CI tests here use a short schedule and tiny
+batches; the >= 200-perturbation agreement test is marked slow and is run on a GPU machine
+(MJXGRIP_TEST_GPU=1 MJXGRIP_SLOW=1 pytest tests/test_engines.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjxgrip import config, geometry, grasp, scene
+
+DEG = math.pi / 180
+
+
+@pytest.fixture(scope="module")
+def short_task():
+    sim = config.SimSpec(approach_s=0.004, close_s=0.2, lift_s=0.08, hold_s=0.02, lift_mm=6.0)
+    return config.TaskSpec(sim=sim)
+
+
+@pytest.fixture(scope="module")
+def compiled(short_task):
+    from mujoco import mjx
+
+    sc = scene.build_scene(short_task)
+    mx = mjx.put_model(sc.model)
+    traces = []
+
+    def run(params, perts):
+        traces.append(1)  # runs once per trace
+        bm, axes = scene.apply_designs_mjx(mx, sc, params)
+        return grasp.simulate_mjx(bm, axes, sc, short_task, perts)
+
+    return sc, jax.jit(run), traces
+
+
+def _designs(task, cutdepths_mm):
+    ps = [
+        geometry.FingerParams.from_spec(dataclasses.replace(task.finger, cutdepth_mm=c))
+        for c in cutdepths_mm
+    ]
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ps)
+
+
+PERTS = np.array([[0, 0, 0], [0, 2e-3, 0]], np.float32)
+
+
+def test_four_designs_one_compile_and_deterministic(short_task, compiled):
+    sc, fn, traces = compiled
+    a = _designs(short_task, [4.5, 3.0, 0.0, 2.0])
+    b = _designs(short_task, [4.0, 1.0, 2.5, 3.5])
+    out_a = jax.block_until_ready(fn(a, PERTS))
+    out_b = fn(b, PERTS)
+    out_a2 = fn(a, PERTS)
+    assert len(traces) == 1  # a new batch of 4 designs reuses the compiled rollout
+    for x, y in zip(out_a, out_a2, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert np.asarray(out_a.qpos_hold).shape == (4, 2, sc.model.nq)
+    assert np.all(np.isfinite(np.asarray(out_a.qpos_hold)))
+    # Designs differ in their physics: the lateral offset is corrected by deep grooves only.
+    a_ = sc.part_qpos_adr + 1
+    y_final = np.asarray(out_a.qpos_hold)[:, 1, a_]
+    assert abs(y_final[0]) < 0.5e-3 and abs(y_final[2]) > 1.5e-3
+    assert not np.array_equal(np.asarray(out_a.qpos_hold), np.asarray(out_b.qpos_hold))
+
+
+def test_mjx_matches_c_on_short_schedule(short_task, compiled):
+    sc, fn, _ = compiled
+    params = _designs(short_task, [4.5, 3.0, 0.0, 2.0])
+    m = fn(params, PERTS)
+    c = grasp.simulate_c(sc, short_task, jax.tree_util.tree_map(np.asarray, params), PERTS)
+    om = grasp.classify(sc, short_task, m, params.stroke)
+    oc = grasp.classify(sc, short_task, c, np.asarray(params.stroke))
+    # Both engines lift the part in the same rollouts (held = success or still settling: a 20 ms
+    # hold is too short to tell a slip from settling, so exact classes are not compared here;
+    # the slow grid test compares aligned flags over a full schedule).
+    held = lambda o: np.isin(np.asarray(o.status), [grasp.Status.SUCCESS, grasp.Status.SLIPPED])  # noqa: E731
+    np.testing.assert_array_equal(held(om), held(oc))
+    assert held(oc).all()
+    # Same in-hand pose within the alignment tolerances' scale.
+    err = np.abs(np.asarray(om.in_hand) - np.asarray(oc.in_hand))
+    assert err[..., :2].max() < 0.3e-3 and err[..., 2].max() < 1 * DEG
+
+
+@pytest.mark.slow
+def test_engines_agree_on_aligned_flags_over_a_grid():
+    """>= 200 perturbations x 2 designs (V-groove and flat): >= 95% identical aligned flags."""
+    from mujoco import mjx
+
+    task = config.TaskSpec(
+        perturb=config.PerturbSpec(x_mm=(-2, 2, 3), y_mm=(-4, 4, 9), theta_deg=(-16, 16, 9))
+    )
+    sc = scene.build_scene(task)
+    perts, shape = grasp.grid_perturbations(task.perturb)
+    centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
+    params = _designs(task, [task.finger.cutdepth_mm, 0.0])
+    mx = mjx.put_model(sc.model)
+    bm, axes = scene.apply_designs_mjx(mx, sc, params)
+    m = jax.jit(lambda mm, p: grasp.simulate_mjx(mm, axes, sc, task, p))(bm, jnp.asarray(perts))
+    c = grasp.simulate_c(sc, task, jax.tree_util.tree_map(np.asarray, params), perts)
+    om = grasp.classify(sc, task, m, params.stroke, nominal=centre)
+    oc = grasp.classify(sc, task, c, np.asarray(params.stroke), nominal=centre)
+    agree = (np.asarray(om.aligned) == np.asarray(oc.aligned)).mean(-1)
+    print("aligned-flag agreement per design:", agree, "aligned rate mjx/c:",
+          np.asarray(om.aligned).mean(-1), np.asarray(oc.aligned).mean(-1))
+    assert perts.shape[0] >= 200
+    assert np.all(agree >= 0.95)
+    # and the physics is non-trivial: the V aligns much more than the flat finger
+    assert np.asarray(oc.aligned)[0].mean() > np.asarray(oc.aligned)[1].mean() + 0.2

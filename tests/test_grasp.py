@@ -1,0 +1,202 @@
+"""Grasp physics on the C MuJoCo engine (the oracle), outcomes and alignment metrics.
+
+Physics-property tests: each asserts a physical fact that a broken scene, controller or finger
+geometry would violate.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from mjxgrip import config, geometry, grasp, scene
+
+DEG = math.pi / 180
+
+
+@pytest.fixture(scope="module")
+def task():
+    return config.TaskSpec()
+
+
+@pytest.fixture(scope="module")
+def sc(task):
+    return scene.build_scene(task)
+
+
+def _params(task, **changes):
+    p = geometry.FingerParams.from_spec(dataclasses.replace(task.finger, **changes))
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[None], p)
+
+
+def _stack(*ps):
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *ps)
+
+
+def _run(sc, task, params, perts):
+    perts = np.concatenate([np.zeros((1, 3), np.float32), np.asarray(perts, np.float32)])
+    snaps = grasp.simulate_c(sc, task, params, perts)
+    return grasp.classify(sc, task, snaps, params.stroke), snaps
+
+
+@pytest.fixture(scope="module")
+def v_and_flat(sc, task):
+    """V-groove and flat finger (same blank, cutdepth 0) on a shared set of perturbations."""
+    perts = [
+        (0, 0, 10 * DEG),
+        (0, 0, -10 * DEG),
+        (0, 2e-3, 0),
+        (0, -2e-3, 0),
+        (2e-3, 1e-3, 5 * DEG),
+        (0, 7e-3, 0),  # the boss lands beyond the groove mouth (half-width 4.5 mm)
+        (0, 3e-3, 20 * DEG),  # both ends far outside the groove's capture range
+    ]
+    params = _stack(_params(task), _params(task, cut="flat"))
+    flat_sc = scene.build_scene(dataclasses.replace(task, finger=dataclasses.replace(task.finger, cut="flat")))
+    out_v, _ = _run(sc, task, jax.tree_util.tree_map(lambda x: x[:1], params), perts)
+    out_f, _ = _run(flat_sc, task, jax.tree_util.tree_map(lambda x: x[1:], params), perts)
+    return out_v, out_f
+
+
+def test_centred_grasp_aligned_with_both_fingers_in_contact(sc, task):
+    """Step the centred grasp in C MuJoCo and look at the contacts at the end of the hold."""
+    m = scene.apply_design_c(sc, jax.tree_util.tree_map(lambda x: x[0], _params(task)))
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(grasp.initial_qpos(sc, np.zeros((1, 3), np.float32)))[0]
+    ctrl = grasp.control_schedule(task)
+    for u in ctrl:
+        d.ctrl[:] = u
+        mujoco.mj_step(m, d)
+    left = set(sc.finger_geom_ids[0])
+    right = set(sc.finger_geom_ids[1])
+    part = {i for i in range(m.ngeom) if m.geom_bodyid[i] == sc.part_body_id}
+    touching = {"left": False, "right": False}
+    for c in d.contact[: d.ncon]:
+        pair = {int(c.geom1), int(c.geom2)}
+        if pair & part and c.dist < 0:
+            touching["left"] |= bool(pair & left)
+            touching["right"] |= bool(pair & right)
+    assert touching == {"left": True, "right": True}
+    # Lifted to the commanded height, at rest in the hand, with little interpenetration.
+    a = sc.part_qpos_adr
+    assert d.qpos[a + 2] > 0.9 * task.sim.lift_mm * 1e-3
+    hand_vel = d.qvel[sc.lift_qpos_adr]
+    assert np.abs(d.qvel[a : a + 3] - [0, 0, hand_vel]).max() < 1e-3  # < 1 mm/s: no jitter
+    assert np.abs(d.qvel[a + 3 : a + 6]).max() < 0.02  # rad/s
+    pen = max(-c.dist for c in d.contact[: d.ncon] if {int(c.geom1), int(c.geom2)} & part)
+    assert pen < 0.5e-3
+    out, _ = _run(sc, task, _params(task), np.zeros((0, 3)))
+    assert int(out.status[0, 0]) == grasp.Status.SUCCESS and bool(out.aligned[0, 0])
+
+
+def test_v_groove_corrects_theta_and_y_that_flat_finger_keeps(v_and_flat):
+    out_v, out_f = v_and_flat
+    # perturbations 1..5 (after the nominal at 0): +-10 deg, +-2 mm lateral, a combination
+    assert np.asarray(out_v.aligned[0, 1:6]).all()
+    assert not np.asarray(out_f.aligned[0, 1:5]).any()
+    # Flat jaws cannot push a round end sideways: a lateral error stays (within 0.3 mm). (A turned
+    # part is not kept at its angle either: squeezed on its round ends it rolls on, or back, by
+    # an amount that depends on the contact history, so only "not aligned" is asserted there.)
+    err_f = np.asarray(out_f.error[0])
+    assert np.all(np.abs(np.abs(err_f[3:5, 1]) - 2e-3) < 0.3e-3)
+    # The V-groove removes it to within the tolerance.
+    err_v = np.asarray(out_v.error[0])
+    assert np.abs(err_v[1:6, 2]).max() < 1 * DEG
+    assert np.abs(err_v[1:6, 1]).max() < 0.5e-3
+
+
+def test_perturbation_beyond_capture_range_is_not_aligned(v_and_flat):
+    out_v, _ = v_and_flat
+    assert not np.asarray(out_v.aligned[0, 6:]).any()
+
+
+def test_zero_force_does_not_hold_the_part(sc, task):
+    out, _ = _run(sc, task, _params(task, force_n=0.0), np.zeros((0, 3)))
+    assert int(out.status[0, 0]) in (grasp.Status.MISSED, grasp.Status.DROPPED)
+    assert not bool(out.aligned[0, 0])
+
+
+def test_c_engine_is_deterministic(sc, task):
+    key = jax.random.key(3)
+    p1 = np.asarray(grasp.sample_perturbations(key, task.perturb, 6))
+    p2 = np.asarray(grasp.sample_perturbations(key, task.perturb, 6))
+    np.testing.assert_array_equal(p1, p2)
+    a = grasp.simulate_c(sc, task, _params(task), p1)
+    b = grasp.simulate_c(sc, task, _params(task), p2)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_sample_perturbations_bounds_and_batch_invariance(task):
+    key = jax.random.key(0)
+    big = np.asarray(grasp.sample_perturbations(key, task.perturb, 64))
+    small = np.asarray(grasp.sample_perturbations(key, task.perturb, 8))
+    np.testing.assert_array_equal(big[:8], small)
+    sig = np.array([3e-3, 3e-3, 8 * DEG])
+    assert np.all(np.abs(big) <= sig + 1e-7)
+    assert np.all(np.abs(big).max(0) > 0.7 * sig)  # actually spans the range
+
+
+def test_grid_perturbations_order_and_centre(task):
+    spec = config.PerturbSpec(x_mm=(-2, 2, 3), y_mm=(-1, 1, 3), theta_deg=(-10, 10, 5))
+    perts, shape = grasp.grid_perturbations(spec)
+    assert shape == (3, 3, 5) and perts.shape == (45, 3)
+    grid = perts.reshape(shape + (3,))
+    np.testing.assert_allclose(grid[1, 1, 2], [0, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(grid[2, 0, 4], [2e-3, -1e-3, 10 * DEG], rtol=1e-6)
+
+
+def _brute_box(g: np.ndarray) -> tuple[int, int, int]:
+    cx, cy, ct = (n // 2 for n in g.shape)
+    best, arg = -1.0, None
+    for a in range(cx + 1):
+        for b in range(cy + 1):
+            for c in range(ct + 1):
+                if g[cx - a : cx + a + 1, cy - b : cy + b + 1, ct - c : ct + c + 1].all():
+                    vol = (a + 0.5) * (b + 0.5) * (c + 0.5)
+                    if vol > best:
+                        best, arg = vol, (a, b, c)
+    return arg
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_capability_box_matches_brute_force(seed):
+    spec = config.PerturbSpec(x_mm=(-2, 2, 5), y_mm=(-3, 3, 7), theta_deg=(-9, 9, 7))
+    rng = np.random.default_rng(seed)
+    xs, ys, ts = np.meshgrid(*(np.linspace(-1, 1, n) for n in (5, 7, 7)), indexing="ij")
+    r = rng.uniform(0.5, 1.2, 3)
+    g = (np.abs(xs) / r[0]) ** 2 + (np.abs(ys) / r[1]) ** 2 + (np.abs(ts) / r[2]) ** 2 < 1.0
+    g &= rng.uniform(size=g.shape) > 0.05
+    g[2, 3, 3] = True
+    box = np.asarray(grasp.capability_box(jnp.asarray(g), spec))
+    a, b, c = _brute_box(g)
+    np.testing.assert_allclose(box, [(a + 0.5) * 1e-3, (b + 0.5) * 1e-3, (c + 0.5) * 3 * DEG], rtol=1e-5)
+
+
+def test_capability_box_empty_when_centre_fails():
+    spec = config.PerturbSpec(x_mm=(-1, 1, 3), y_mm=(-1, 1, 3), theta_deg=(-1, 1, 3))
+    g = np.ones((3, 3, 3), bool)
+    g[1, 1, 1] = False
+    assert np.all(np.asarray(grasp.capability_box(jnp.asarray(g), spec)) == 0)
+
+
+def test_variance_alignment_index_closed_form():
+    """A perfectly aligning gripper scores 1, one that passes the input through scores 0."""
+    perts = np.random.default_rng(0).uniform(-1, 1, (400, 3)).astype(np.float32) * [3e-3, 3e-3, 0.1]
+    status = np.zeros((2, 400), np.int32)
+    in_hand = np.stack([np.zeros((400, 3)), perts]).astype(np.float32)
+    out = grasp.Outcomes(status, in_hand, np.zeros((2, 400)), np.ones((2, 400), bool), in_hand)
+    m = grasp.alignment_metrics(out, perts)
+    np.testing.assert_allclose(np.asarray(m.variance_alignment), [1.0, 0.0], atol=1e-5)
+    np.testing.assert_allclose(float(m.sigma_ang_rad[1]), 2 * 0.1 / math.sqrt(12), rtol=0.1)
+
+
+def test_uncentred_grid_rejected_for_capability_box():
+    with pytest.raises(config.ConfigError, match="perturb.y_mm"):
+        grasp.check_grid_centred(config.PerturbSpec(y_mm=(-1.0, 2.0, 5)))
