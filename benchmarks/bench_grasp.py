@@ -6,7 +6,8 @@ jitted MJX function returns only small per-rollout results, so timing excludes l
 compile time is reported separately. Each record carries a quality checksum (success and aligned
 counts of the batch, NaN count) so a speed-up that breaks the physics shows.
 
-Env: MJXGRIP_BENCH_IMPL=jax|warp picks the MJX implementation (default jax).
+Env: MJXGRIP_BENCH_IMPL=jax|warp picks the MJX implementation (default jax);
+MJXGRIP_BENCH_BATCHES=1024,8192 overrides the MJX batch sizes, MJXGRIP_BENCH_C the C batch.
 """
 
 from __future__ import annotations
@@ -26,6 +27,15 @@ SIZES = {
     "small": {"mjx": [256, 1024], "c": 256, "repeats": 3},
     "full": {"mjx": [2048, 8192, 32768], "c": 4096, "repeats": 5},
 }
+
+
+def _sizes(size: str) -> dict:
+    cfg = dict(SIZES[size])
+    if os.environ.get("MJXGRIP_BENCH_BATCHES"):
+        cfg["mjx"] = [int(b) for b in os.environ["MJXGRIP_BENCH_BATCHES"].split(",")]
+    if os.environ.get("MJXGRIP_BENCH_C"):
+        cfg["c"] = int(os.environ["MJXGRIP_BENCH_C"])
+    return cfg
 
 
 def _setup(num: int, key_seed: int = 0):
@@ -54,7 +64,7 @@ def _quality(sc, task, snaps, stroke) -> dict:
 
 
 def bench_c(size: str) -> list[dict]:
-    cfg = SIZES[size]
+    cfg = _sizes(size)
     task, sc, perts, params = _setup(cfg["c"])
     steps = len(grasp.control_schedule(task))
     threads = os.cpu_count() or 1
@@ -84,7 +94,7 @@ def bench_c(size: str) -> list[dict]:
 def bench_mjx(size: str) -> list[dict]:
     from mujoco import mjx
 
-    cfg = SIZES[size]
+    cfg = _sizes(size)
     impl = os.environ.get("MJXGRIP_BENCH_IMPL", "jax")
     recs = []
     for n in cfg["mjx"]:
