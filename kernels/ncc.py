@@ -18,7 +18,7 @@ With a mask M (binary) the score is OpenCV's masked TM_CCOEFF_NORMED::
     T' = M (T - sum(M T) / sum(M)),   I' = M (I_window - sum(M I_window) / sum(M))
     score = sum(T' I') / sqrt(sum(T'^2) sum(I'^2))
 
-and windows whose variance is (numerically) zero score 0, as in OpenCV.
+and windows whose variance is (numerically) zero score 0, with OpenCV's threshold.
 
 Numerics: float32 cancellation in ``sum(M I^2) - sum(M I)^2 / sum(M)`` is kept small by centring
 each image on its mean before the transforms; everything else is FFTs and elementwise maths, so
@@ -150,9 +150,16 @@ def prepare_templates(
     )
 
 
-def _normalize(num: jax.Array, var: jax.Array, norm: jax.Array) -> jax.Array:
-    """OpenCV's normalization, including its handling of (near) zero-variance windows."""
-    t = jnp.sqrt(jnp.maximum(var, 0.0)) * norm
+_FLAT = 10.0 * float(np.finfo(np.float32).eps)
+
+
+def _normalize(num: jax.Array, var: jax.Array, norm: jax.Array, raw2: jax.Array) -> jax.Array:
+    """OpenCV's normalization, including its handling of (near) zero-variance windows: a window
+    whose variance sum is <= min(0.5, 10 FLT_EPSILON sum(M I^2)) (raw, uncentred intensities)
+    counts as flat and scores 0."""
+    var = jnp.maximum(var, 0.0)
+    flat = var <= jnp.minimum(0.5, _FLAT * raw2)
+    t = jnp.where(flat, 0.0, jnp.sqrt(var) * norm)
     safe_t = jnp.where(t > 0, t, 1.0)
     return jnp.where(
         jnp.abs(num) < t,
@@ -183,7 +190,8 @@ def ncc_fft(prep: NCCTemplates, images: jax.Array, index: jax.Array | None = Non
     oh, ow = h - th + 1, w - tw + 1
     with jax.named_scope("ncc_fft"):
         # Centre each image: the variance below is a difference of two large sums otherwise.
-        x = images - jnp.mean(images, axis=(1, 2), keepdims=True)
+        mu = jnp.mean(images, axis=(1, 2), keepdims=True)
+        x = images - mu
         fx = jnp.fft.rfft2(x, s=(fh, fw))  # (B, Fh, Fw')
         fx2 = jnp.fft.rfft2(x * x, s=(fh, fw))
 
@@ -212,7 +220,9 @@ def ncc_fft(prep: NCCTemplates, images: jax.Array, index: jax.Array | None = Non
         s2 = corr(fx2[:, None], mspec)
         n = counts[..., None, None]
         var = s2 - s1 * s1 / jnp.maximum(n, 1.0)
-        return _normalize(num, var, norms[..., None, None])
+        mu = mu[:, None]  # (B, 1, 1, 1)
+        raw2 = s2 + 2.0 * mu * s1 + n * mu * mu
+        return _normalize(num, var, norms[..., None, None], raw2)
 
 
 def _patches(images: jax.Array, th: int, tw: int) -> jax.Array:
@@ -246,8 +256,10 @@ def ncc_direct(
     m = _masks_array(masks, num, th, tw)
     m = jnp.broadcast_to(m, (num, th, tw)).reshape(num, th * tw)
     t = templates.reshape(num, th * tw)
-    x = images - jnp.mean(images, axis=(1, 2), keepdims=True)
+    mu = jnp.mean(images, axis=(1, 2), keepdims=True)
+    x = images - mu
     p = _patches(x, th, tw)  # (B, oh, ow, k)
+    raw = _patches(images, th, tw)
 
     def one(args):
         mk, tk = args
@@ -257,7 +269,8 @@ def ncc_direct(
         d = mk * (p - pm[..., None])
         numer = jnp.einsum("bvuk,k->bvu", d, a, precision=_HI)
         var = jnp.einsum("bvuk,bvuk->bvu", d, d, precision=_HI)
-        return _normalize(numer, var, jnp.sqrt(jnp.sum(a * a)))
+        raw2 = jnp.einsum("bvuk,k->bvu", raw * raw, mk, precision=_HI)
+        return _normalize(numer, var, jnp.sqrt(jnp.sum(a * a)), raw2)
 
     out = jax.lax.map(one, (m, t))  # (N, B, oh, ow)
     return jnp.moveaxis(out, 0, 1)

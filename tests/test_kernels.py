@@ -1,18 +1,19 @@
 """Kernels: the FFT NCC kernel against OpenCV's TM_CCOEFF_NORMED and its direct twin; pyrDown."""
 
 import cv2
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from mjxgrip.kernels import ncc, pyramid
+from mjxgrip.kernels.ncc import ncc_flops, next_fast_len
 
-from mjxgrip.kernels.ncc import (
-    ncc_direct,
-    ncc_fft,
-    ncc_flops,
-    next_fast_len,
-    prepare_templates,
-)
-from mjxgrip.kernels.pyramid import pyr_down, pyr_down_levels
+# jitted once per shape: eager dispatch would compile every primitive separately
+ncc_fft = jax.jit(ncc.ncc_fft)
+ncc_direct = jax.jit(ncc.ncc_direct)
+prepare_templates = jax.jit(ncc.prepare_templates, static_argnames="fft_shape")
+pyr_down = jax.jit(pyramid.pyr_down)
+pyr_down_levels = jax.jit(pyramid.pyr_down_levels, static_argnums=1)
 
 B, H, W = 2, 48, 56
 N, TH, TW = 4, 13, 17

@@ -26,6 +26,7 @@ from mjxgrip.vision.match import (
 )
 from mjxgrip.vision.render import render_scenes
 from mjxgrip.vision.templates import (
+    _COUNT_TOL,
     build_template_bank,
     is_periodic,
     num_templates_for_step,
@@ -217,7 +218,7 @@ def _template_selection(table: VisionTable, step: jax.Array):
     k = jnp.round(a / step)
     f_idx = jnp.arange(nf)
     if table.periodic:
-        num = jnp.ceil(2 * jnp.pi / step - 1e-6)
+        num = jnp.ceil(2 * jnp.pi / step - _COUNT_TOL)
 
         def fine_of(kk):
             exists = (kk >= 0) & (kk < num)
@@ -227,7 +228,7 @@ def _template_selection(table: VisionTable, step: jax.Array):
             return jnp.mod(kk, num)
 
     else:
-        kmax = jnp.floor(table.range_rad / (2 * step) + 0.5 + 1e-6)
+        kmax = jnp.floor(table.range_rad / (2 * step) + 0.5 + _COUNT_TOL)
         f0 = jnp.round(-a[0] / fine)
 
         def fine_of(kk):

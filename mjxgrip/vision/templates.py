@@ -45,6 +45,9 @@ __all__ = [
 ]
 
 _TWO_PI = 2.0 * math.pi
+# A step that divides the range up to this fraction of a step counts as dividing it exactly
+# (float32 traced steps: 2 pi / radians(2.5) = 144.00001).
+_COUNT_TOL = 1e-4
 
 
 def is_periodic(range_rad: float) -> bool:
@@ -57,9 +60,9 @@ def template_angles(theta_step_rad: float, range_rad: float) -> np.ndarray:
     if not (theta_step_rad > 0 and math.isfinite(theta_step_rad)):
         raise ValueError(f"theta_step_rad = {theta_step_rad!r} must be a positive number")
     if is_periodic(range_rad):
-        n = int(math.ceil(_TWO_PI / theta_step_rad - 1e-6))
+        n = int(math.ceil(_TWO_PI / theta_step_rad - _COUNT_TOL))
         return np.arange(n) * theta_step_rad
-    k = int(math.floor(range_rad / (2 * theta_step_rad) + 0.5 + 1e-9))
+    k = int(math.floor(range_rad / (2 * theta_step_rad) + 0.5 + _COUNT_TOL))
     return np.arange(-k, k + 1) * theta_step_rad
 
 
@@ -67,8 +70,8 @@ def num_templates_for_step(theta_step_rad: jax.Array, range_rad: float) -> jax.A
     """Number of templates (float32, jnp; traceable in `theta_step_rad`) for a step and range."""
     step = jnp.asarray(theta_step_rad, jnp.float32)
     if is_periodic(range_rad):
-        return jnp.ceil(_TWO_PI / step - 1e-6)
-    return 2.0 * jnp.floor(range_rad / (2.0 * step) + 0.5 + 1e-6) + 1.0
+        return jnp.ceil(_TWO_PI / step - _COUNT_TOL)
+    return 2.0 * jnp.floor(range_rad / (2.0 * step) + 0.5 + _COUNT_TOL) + 1.0
 
 
 @dataclasses.dataclass(frozen=True)
