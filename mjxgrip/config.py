@@ -184,11 +184,25 @@ class AlignSpec:
     tol_y_mm: float = 0.5
     tol_theta_deg: float = 1.0
     target_rate: float = 0.99  # "can compensate" threshold on the compensation rate
+    # evaluate_batch: grasps drawn from each design's vision error distribution (the grid adds
+    # its own: 5 x 9 x 11 = 495 by default, so 529 more make 1024 grasps per design)
+    num_compensation_grasps: int = 529
+    num_vision_scenes: int = 1000  # scenes of the vision table the errors are drawn from
+    stress_limit_mpa: float = 25.0  # finger material limit for the stress index (printed plastic)
+    # Vision runtime model runtime(N) = intercept + per_template * N seconds per image; with
+    # per_template = 0 it is measured on the current device when the task is first evaluated.
+    runtime_intercept_s: float = 0.0
+    runtime_per_template_s: float = 0.0
 
     def __post_init__(self):
         for name in ("tol_x_mm", "tol_y_mm", "tol_theta_deg"):
             _check_range("align", name, getattr(self, name), 1e-6, 100.0)
         _check_range("align", "target_rate", self.target_rate, 0.0, 1.0)
+        _check_range("align", "num_compensation_grasps", self.num_compensation_grasps, 1, 10**7)
+        _check_range("align", "num_vision_scenes", self.num_vision_scenes, 1, 10**6)
+        _check_range("align", "stress_limit_mpa", self.stress_limit_mpa, 1e-3, 1e5)
+        _check_range("align", "runtime_intercept_s", self.runtime_intercept_s, 0.0, 1e3)
+        _check_range("align", "runtime_per_template_s", self.runtime_per_template_s, 0.0, 1e3)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -261,7 +275,7 @@ class VisionSpec:
     num_candidates: int = 3  # angle peaks kept at the coarse level
     fine_window_deg: float = 3.0  # fine level evaluates +-this around each coarse candidate
     refine_steps: int = 0  # optax (Adam) continuous refinement steps after the parabola; 0 = off
-    refine_lr_px: float = 0.05  # Adam step, in pixels of motion at the part's rim
+    refine_lr_px: float = 0.1  # Adam step, in pixels of motion at the part's rim
     batch_size: int = 16  # images per matcher chunk (bounds memory)
     # error model
     num_scenes: int = 1000
@@ -348,6 +362,10 @@ class OptimizeSpec:
     penalty_weight: float = 1e4  # per unit of constraint violation (rate shortfall etc.)
     margin_weight: float = 0.1  # tie-break reward per unit of compensation rate above target
     checkpoint_every: int = 1  # generations between checkpoints; 0 = no checkpoints
+    # what `mjxgrip run` optimizes: these finger parameters (within geometry.PARAM_BOUNDS) and
+    # the vision rotation step in [vision.table_step_deg, max_theta_step_deg]
+    finger_params: tuple[str, ...] = ("cutdepth", "cutangle", "depth", "width", "force")
+    max_theta_step_deg: float = 20.0
 
     def __post_init__(self):
         _check_range("optimize", "num_generations", self.num_generations, 1, 100_000)
@@ -363,6 +381,14 @@ class OptimizeSpec:
         _check_range("optimize", "penalty_weight", self.penalty_weight, 0.0, 1e12)
         _check_range("optimize", "margin_weight", self.margin_weight, 0.0, 1e6)
         _check_range("optimize", "checkpoint_every", self.checkpoint_every, 0, 100_000)
+        _check_range("optimize", "max_theta_step_deg", self.max_theta_step_deg, 0.1, 90.0)
+        allowed = ("length", "width", "depth", "chfdepth", "chfangle", "cutdepth", "cutangle",
+                   "cutfill", "cutwidth", "wallangle1", "wallangle2", "tcpoffset", "jawdist",
+                   "stroke", "force")
+        for name in self.finger_params:
+            _check_choice("optimize", "finger_params[]", name, allowed)
+        if len(set(self.finger_params)) != len(self.finger_params):
+            raise ConfigError(f"optimize.finger_params = {list(self.finger_params)} has duplicates")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -444,9 +444,11 @@ def capability_box(aligned_grid: jax.Array, spec: PerturbSpec) -> jax.Array:
     """Largest centred box of the perturbation grid inside which every grasp ends aligned.
 
     Every box symmetric about the grid centre, (2a+1) x (2b+1) x (2c+1) cells, is checked with a
-    summed-volume table (pure jnp, batched over leading axes); its half-widths count each cell's
-    own half-step, so the centre cell alone is +-step/2. "Largest" maximizes the box volume
-    normalized by the grid's ranges. No aligned centre -> all zeros.
+    summed-volume table (pure jnp, batched over leading axes). "Largest" maximizes the box volume
+    normalized by the grid's ranges, each cell counting its own half-step (so a box that is thin
+    along one axis still ranks by the other two). The reported half-widths are the largest
+    *tested* perturbations inside the box, a * step: every simulated grasp within +-(a, b, c)
+    steps ended aligned. A centre that is not aligned gives all zeros (as does the centre alone).
 
     Args:
       aligned_grid: (..., nx, ny, nt) bool.
@@ -489,9 +491,7 @@ def capability_box(aligned_grid: jax.Array, spec: PerturbSpec) -> jax.Array:
     best = jnp.argmax(flat, -1)
     ia, ib, ic = jnp.unravel_index(best, (cx + 1, cy + 1, ct + 1))
     ok = jnp.take_along_axis(flat, best[..., None], -1)[..., 0] > 0
-    out = jnp.stack(
-        [(ia + 0.5) * step(xs), (ib + 0.5) * step(ys), (ic + 0.5) * step(ts)], -1
-    ).astype(jnp.float32)
+    out = jnp.stack([ia * step(xs), ib * step(ys), ic * step(ts)], -1).astype(jnp.float32)
     return jnp.where(ok[..., None], out, 0.0)
 
 

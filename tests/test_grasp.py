@@ -176,7 +176,7 @@ def test_capability_box_matches_brute_force(seed):
     g[2, 3, 3] = True
     box = np.asarray(grasp.capability_box(jnp.asarray(g), spec))
     a, b, c = _brute_box(g)
-    np.testing.assert_allclose(box, [(a + 0.5) * 1e-3, (b + 0.5) * 1e-3, (c + 0.5) * 3 * DEG], rtol=1e-5)
+    np.testing.assert_allclose(box, [a * 1e-3, b * 1e-3, c * 3 * DEG], rtol=1e-5, atol=1e-9)
 
 
 def test_capability_box_empty_when_centre_fails():

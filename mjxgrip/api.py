@@ -1,0 +1,507 @@
+"""evaluate_batch and friends: one call from finger + vision designs to every metric.
+
+`evaluate_batch(key, design, *, task)` is the public JAX entry point: pure, jit/vmap/scan-able,
+one compile per task. It combines
+- the grasp side: rollouts of every design over the task's perturbation grid (alignment
+  capability box, success and alignment rates, variance alignment) and over grasp perturbations
+  drawn from *that design's* vision error distribution (compensation rate);
+- the vision side: matcher error statistics for the design's rotation step, read from a vision
+  table scored once on a fine angle grid (static shapes for a continuous step), and the predicted
+  runtime per pick from a runtime model;
+- manufacturability: finger stress and volume indices and the sanity flag;
+- the joint objective (`mjxgrip.optimize.joint_objective`).
+
+Engines: with `engine = "mjx"` (the default on a GPU) rollouts run in-graph. With `engine = "c"`
+(the default on CPU, where MJX is 50-100x slower than C MuJoCo) they run in C MuJoCo on all cores
+through `jax.pure_callback`: still callable under jit/vmap/scan, but the rollouts leave the graph.
+
+Per-task state that is expensive and key-independent (scene, MJX model, vision table, runtime
+model) is built once per task by `task_context(task)` and cached.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjxgrip import geometry, grasp, optimize, scene as scene_lib
+from mjxgrip.config import TaskSpec, task_to_dict
+
+__all__ = [
+    "VisionParams",
+    "Design",
+    "Metrics",
+    "TaskContext",
+    "task_context",
+    "resolve_engine",
+    "initial_design",
+    "check_design",
+    "evaluate_batch",
+    "align_report",
+]
+
+
+class VisionParams(NamedTuple):
+    """Vision parameters of a design (leading batch axis (D,))."""
+
+    theta_step_rad: jax.Array  # template rotation quantization
+
+
+class Design(NamedTuple):
+    """A batch of joint designs: finger + vision parameters, each leaf with leading axis (D,)."""
+
+    finger: geometry.FingerParams
+    vision: VisionParams
+
+
+class Metrics(NamedTuple):
+    """evaluate_batch's output; every leaf has the leading batch axis (D,). SI units."""
+
+    vision_angle_std_rad: jax.Array
+    vision_pos_std_m: jax.Array  # mean of the x and y error std
+    vision_angle_p99_rad: jax.Array  # 99th percentile of |angle error|
+    vision_pos_p99_m: jax.Array  # 99th percentile of |position error|
+    vision_gross_rate: jax.Array  # fraction of gross matcher failures
+    num_templates: jax.Array
+    runtime_s: jax.Array  # predicted vision runtime per pick
+    capability_box: jax.Array  # (D, 3) half-widths [dx_m, dy_m, dtheta_rad]
+    success_rate: jax.Array  # over the perturbation grid
+    alignment_rate: jax.Array  # over the perturbation grid
+    variance_alignment: jax.Array
+    compensation_rate: jax.Array  # aligned fraction under this design's vision errors
+    stress_index: jax.Array
+    volume_index: jax.Array
+    sane: jax.Array  # bool
+    objective: jax.Array  # joint objective, lower is better
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskContext:
+    """Key-independent, per-task state shared by every evaluate_batch call of that task."""
+
+    task: TaskSpec
+    engine: str
+    scene: scene_lib.Scene
+    mjx_model: Any
+    grid: np.ndarray  # (G, 3) perturbation grid
+    grid_shape: tuple[int, int, int]
+    centre: int  # index of the nominal (unperturbed) grasp in the grid
+    table: Any  # vision.VisionTable
+    runtime_model: Any  # vision.RuntimeModel
+    volume_limit_m3: float
+
+    def __hash__(self):
+        return id(self)
+
+    def __eq__(self, other):
+        return self is other
+
+
+def resolve_engine(task: TaskSpec) -> str:
+    """The rollout engine: the configured one, or for "auto" MJX on a GPU and C MuJoCo otherwise."""
+    if task.engine.engine != "auto":
+        return task.engine.engine
+    return "mjx" if jax.default_backend() in ("gpu", "cuda", "rocm", "tpu") else "c"
+
+
+def _runtime_model(task: TaskSpec):
+    """Predicted matcher runtime per image: from the vision spec's fitted coefficients if set,
+    else measured now on this device (the JAX matcher at a few template counts)."""
+    from mjxgrip import vision
+
+    spec = task.vision
+    al = task.align
+    if al.runtime_per_template_s > 0:
+        return vision.RuntimeModel(
+            intercept_s=jnp.float32(al.runtime_intercept_s),
+            per_template_s=jnp.float32(al.runtime_per_template_s),
+            label="config",
+        )
+    from mjxgrip.vision.report import measure_runtime
+
+    images, _ = vision.render_scene_set(jax.random.key(spec.seed + 1), task, spec.runtime_images)
+    rt = measure_runtime(task, (20.0, 10.0, 5.0), np.asarray(images), backends=("jax",), repeats=2)
+    return vision.runtime_model_from_dict(rt["jax_model"])
+
+
+@functools.lru_cache(maxsize=8)
+def task_context(task: TaskSpec) -> TaskContext:
+    """Build (once per task) the scene, MJX model, perturbation grid, vision table, runtime model."""
+    from mjxgrip import vision
+
+    grasp.check_grid_centred(task.perturb)
+    engine = resolve_engine(task)
+    sc = scene_lib.build_scene(task)
+    mx = None
+    if engine == "mjx":
+        from mujoco import mjx
+
+        mx = mjx.put_model(sc.model, impl=task.engine.impl)
+    grid, shape = grasp.grid_perturbations(task.perturb)
+    centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
+    steps = (task.vision.theta_step_deg, task.optimize.max_theta_step_deg)
+    table = vision.build_vision_table(
+        jax.random.key(task.vision.seed),
+        task,
+        num_scenes=task.align.num_vision_scenes,
+        max_step_deg=max(steps),
+    )
+    p0 = geometry.FingerParams.from_spec(task.finger)
+    blank = float(p0.length * p0.width * p0.depth)
+    return TaskContext(
+        task=task,
+        engine=engine,
+        scene=sc,
+        mjx_model=mx,
+        grid=grid,
+        grid_shape=shape,
+        centre=centre,
+        table=table,
+        runtime_model=_runtime_model(task),
+        volume_limit_m3=2.0 * blank,
+    )
+
+
+def initial_design(task: TaskSpec) -> Design:
+    """The task's initial design (finger from `task.finger`, step from `task.vision`), batch 1."""
+    f = geometry.FingerParams.from_spec(task.finger)
+    f = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32)[None], f)
+    v = VisionParams(jnp.full((1,), math.radians(task.vision.theta_step_deg), jnp.float32))
+    return Design(f, v)
+
+
+def check_design(design: Design, task: TaskSpec) -> None:
+    """Host-side validation of a design batch: structure, shapes, NaN, bounds, sanity.
+
+    Raises:
+      ValueError naming the field (and batch index) with the allowed range.
+    """
+    if not isinstance(design, Design):
+        raise TypeError(f"design must be an mjxgrip.Design, got {type(design).__name__}")
+    leaves = {f"finger.{k}": v for k, v in design.finger._asdict().items()}
+    leaves["vision.theta_step_rad"] = design.vision.theta_step_rad
+    shapes = {k: np.shape(v) for k, v in leaves.items()}
+    first = next(iter(shapes.values()))
+    if len(first) != 1:
+        raise ValueError(f"design leaves need one leading batch axis (D,), got shape {first}")
+    for k, s in shapes.items():
+        if s != first:
+            raise ValueError(f"design.{k} has shape {s}, expected {first} like the other fields")
+    step = np.asarray(design.vision.theta_step_rad, np.float64)
+    lo, hi = _step_bounds(task)
+    bad = ~np.isfinite(step) | (step < lo - 1e-9) | (step > hi + 1e-9)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(
+            f"design.vision.theta_step_rad[{i}] = {step[i]!r} is out of range: allowed "
+            f"[{lo:.6g}, {hi:.6g}] rad ({math.degrees(lo):g}..{math.degrees(hi):g} deg)"
+        )
+    geometry.check_finger_params(
+        jax.tree_util.tree_map(np.asarray, design.finger), task.finger.cut
+    )
+
+
+def _step_bounds(task: TaskSpec) -> tuple[float, float]:
+    return math.radians(task.vision.table_step_deg), math.radians(task.optimize.max_theta_step_deg)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rollouts inside evaluate_batch
+
+
+def _rollouts(ctx: TaskContext, finger: geometry.FingerParams, perts: jax.Array) -> grasp.Snapshots:
+    """Snapshots (D, P) for designs `finger` (D,) and per-design perturbations (D, P, 3)."""
+    task, sc = ctx.task, ctx.scene
+    if ctx.engine == "mjx":
+        bm, axes = scene_lib.apply_designs_mjx(ctx.mjx_model, sc, finger)
+        return grasp.simulate_mjx(bm, axes, sc, task, perts)
+
+    d, p = perts.shape[0], perts.shape[1]
+    nq, nv = sc.model.nq, sc.model.nv
+    f32 = jnp.float32
+    shapes = grasp.Snapshots(
+        jax.ShapeDtypeStruct((d, p, nq), f32),
+        jax.ShapeDtypeStruct((d, p, nq), f32),
+        jax.ShapeDtypeStruct((d, p, nq), f32),
+        jax.ShapeDtypeStruct((d, p, nv), f32),
+        jax.ShapeDtypeStruct((d, p), f32),
+    )
+
+    def host(finger_np, perts_np):
+        snaps = grasp.simulate_c(
+            sc, task, finger_np, np.asarray(perts_np), num_threads=task.engine.num_threads
+        )
+        return grasp.Snapshots(*(np.asarray(x, np.float32) for x in snaps))
+
+    return jax.pure_callback(host, shapes, finger, perts, vmap_method="sequential")
+
+
+def _vision_perturbations(key, ctx: TaskContext, errors: jax.Array, num: int) -> jax.Array:
+    """Grasp perturbations (num, 3) caused by matcher errors (S, 3) of one design.
+
+    The gripper is placed at the *estimated* pose; the part's true pose in the gripper frame is
+    then R(-theta_est) (p_true - p_est) and theta_true - theta_est. Indices are drawn with `key`,
+    shared by every design of a batch (common random numbers).
+    """
+    idx = jax.random.randint(key, (num,), 0, errors.shape[0])
+    truth = ctx.table.truth[idx]
+    err = errors[idx]
+    theta_est = truth[:, 2] + err[:, 2]
+    c, s = jnp.cos(-theta_est), jnp.sin(-theta_est)
+    dx, dy = -err[:, 0], -err[:, 1]
+    return jnp.stack([c * dx - s * dy, s * dx + c * dy, -err[:, 2]], -1)
+
+
+def _vision_stats(table, errors: jax.Array, step: jax.Array) -> tuple[jax.Array, ...]:
+    ang = jnp.abs(errors[:, 2])
+    pos = jnp.linalg.norm(errors[:, :2], axis=-1)
+    gross = (ang > jnp.maximum(table.gross_angle_rad, step)) | (pos > table.gross_position_m)
+    ok = ~gross
+    n = jnp.maximum(ok.sum(), 1)
+
+    def std(x):
+        m = jnp.where(ok, x, 0.0).sum() / n
+        return jnp.sqrt(jnp.where(ok, (x - m) ** 2, 0.0).sum() / n)
+
+    return (
+        std(errors[:, 2]),
+        0.5 * (std(errors[:, 0]) + std(errors[:, 1])),
+        jnp.percentile(ang, 99.0),
+        jnp.percentile(pos, 99.0),
+        gross.mean(),
+    )
+
+
+def evaluate_batch(key: jax.Array, design: Design, *, task: TaskSpec) -> Metrics:
+    """Evaluate a batch of joint finger + vision designs.
+
+    Pure and un-jitted (jit it at the top, with `task` static); works under jit, vmap and
+    lax.scan and traces once per task and batch size.
+
+    Args:
+      key: PRNG key; draws the grasp perturbations from each design's vision errors (the same
+        draws for every design of the batch: common random numbers).
+      design: `Design` with leading batch axis (D,): FingerParams in SI units (see
+        `mjxgrip.geometry.PARAM_BOUNDS`) and `VisionParams.theta_step_rad` in
+        [vision.table_step_deg, optimize.max_theta_step_deg] (radians). Validate host-side
+        inputs with `check_design` first: inside a trace values cannot be checked.
+      task: the task (static).
+
+    Returns:
+      `Metrics` with leading axis (D,).
+    """
+    from mjxgrip import vision
+
+    ctx = task_context(task)
+    finger, step = design.finger, jnp.asarray(design.vision.theta_step_rad, jnp.float32)
+    num_designs = step.shape[0]
+    cut = task.finger.cut
+
+    with jax.named_scope("vision"):
+        errors = jax.vmap(lambda s: vision.errors_for_step(ctx.table, s))(step)  # (D, S, 3)
+        stats = jax.vmap(lambda e, s: _vision_stats(ctx.table, e, s))(errors, step)
+        num_t = vision.num_templates_for_step(step, ctx.table.range_rad)
+        runtime = vision.predict_runtime_s(ctx.runtime_model, num_t)
+
+    with jax.named_scope("perturb"):
+        nv = task.align.num_compensation_grasps
+        vis = jax.vmap(lambda e: _vision_perturbations(key, ctx, e, nv))(errors)  # (D, nv, 3)
+        grid = jnp.broadcast_to(jnp.asarray(ctx.grid), (num_designs,) + ctx.grid.shape)
+        perts = jnp.concatenate([grid, vis], axis=1)
+
+    with jax.named_scope("rollout"):
+        snaps = _rollouts(ctx, finger, perts)
+
+    with jax.named_scope("outcomes"):
+        out = grasp.classify(ctx.scene, task, snaps, finger.stroke, nominal=ctx.centre)
+        g = ctx.grid.shape[0]
+        grid_out = jax.tree_util.tree_map(lambda x: x[:, :g], out)
+        am = grasp.alignment_metrics(grid_out, jnp.asarray(ctx.grid))
+        box = grasp.capability_box(grid_out.aligned.reshape((num_designs,) + ctx.grid_shape),
+                                   task.perturb)
+        comp = out.aligned[:, g:].mean(-1)
+
+    with jax.named_scope("manufacturing"):
+        stress = geometry.stress_index(finger, cut, task.align.stress_limit_mpa * 1e6)
+        volume = geometry.volume_index(finger, cut, ctx.volume_limit_m3)
+        sane = geometry.finger_sanity(finger, cut)
+
+    objective = optimize.joint_objective(
+        runtime, comp, stress, sane, target_rate=task.align.target_rate, spec=task.optimize
+    )
+    return Metrics(
+        vision_angle_std_rad=stats[0],
+        vision_pos_std_m=stats[1],
+        vision_angle_p99_rad=stats[2],
+        vision_pos_p99_m=stats[3],
+        vision_gross_rate=stats[4],
+        num_templates=num_t.astype(jnp.float32),
+        runtime_s=runtime,
+        capability_box=box,
+        success_rate=am.success_rate,
+        alignment_rate=am.alignment_rate,
+        variance_alignment=am.variance_alignment,
+        compensation_rate=comp,
+        stress_index=stress,
+        volume_index=volume,
+        sane=sane,
+        objective=objective,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# mjxgrip align
+
+
+def _plot_outcome_map(path: Path, aligned, status, grid_shape, spec, box, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    xs, ys, ts = grasp._grid_axes(spec)
+    a = np.asarray(aligned, float).reshape(grid_shape)
+    st = np.asarray(status).reshape(grid_shape)
+    frac = a.mean(axis=1)  # over y: (nx, nt)
+    fail = (st == grasp.Status.SIM_FAILURE).mean(axis=1)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    ext = [math.degrees(ts[0]), math.degrees(ts[-1]), xs[0] * 1e3, xs[-1] * 1e3]
+    dt = math.degrees(ts[1] - ts[0]) / 2 if len(ts) > 1 else 0.5
+    dx = (xs[1] - xs[0]) * 1e3 / 2 if len(xs) > 1 else 0.5
+    ext = [ext[0] - dt, ext[1] + dt, ext[2] - dx, ext[3] + dx]
+    im = axes[0].imshow(frac, origin="lower", aspect="auto", extent=ext, vmin=0, vmax=1,
+                        cmap="viridis")
+    hx, hy, ht = (float(v) for v in box)
+    axes[0].add_patch(plt.Rectangle((-math.degrees(ht), -hx * 1e3), 2 * math.degrees(ht),
+                                    2 * hx * 1e3, fill=False, ec="red", lw=2,
+                                    label=f"capability box (+-{hy * 1e3:.1f} mm in y)"))
+    axes[0].set_xlabel("perturbation dtheta [deg]")
+    axes[0].set_ylabel("perturbation dx (closing axis) [mm]")
+    axes[0].set_title("fraction aligned (over dy)")
+    axes[0].legend(loc="upper right", fontsize=8)
+    fig.colorbar(im, ax=axes[0])
+    mid = grid_shape[0] // 2
+    cls = st[mid]  # (ny, nt) at dx = 0
+    cmap = matplotlib.colors.ListedColormap(["#2a9d8f", "#e9c46a", "#f4a261", "#e76f51", "#6d597a"])
+    ext2 = [ext[0], ext[1], ys[0] * 1e3 - 0.5, ys[-1] * 1e3 + 0.5]
+    shown = np.where(np.asarray(aligned).reshape(grid_shape)[mid], -1, cls)
+    cmap2 = matplotlib.colors.ListedColormap(["#1d3557"] + list(cmap.colors))
+    axes[1].imshow(shown + 1, origin="lower", aspect="auto", extent=ext2, vmin=0, vmax=5,
+                   cmap=cmap2, interpolation="nearest")
+    axes[1].set_xlabel("perturbation dtheta [deg]")
+    axes[1].set_ylabel("perturbation dy (lateral) [mm]")
+    names = ["aligned", "success, misaligned", "slipped", "dropped", "missed", "sim failure"]
+    handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in cmap2.colors]
+    axes[1].legend(handles, names, fontsize=7, loc="upper right")
+    axes[1].set_title("outcome at dx = 0")
+    fig.suptitle(title + (f"   (sim failures {fail.mean():.1%})" if fail.any() else ""))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def align_report(
+    task: TaskSpec, out_dir: str | Path, *, progress: bool = True
+) -> dict[str, Any]:
+    """`mjxgrip align`: the alignment capability of the task's finger over the perturbation grid.
+
+    Writes into `out_dir`: `outcome_map.png` (fraction aligned over dx x dtheta with the
+    capability box, outcome classes at dx = 0), `outcomes.csv` (every grid grasp),
+    `metrics.json` (all metrics and the resolved config), `finger.stl` (mm).
+
+    Returns:
+      The metrics dict written to metrics.json.
+    """
+    from tqdm.auto import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    grasp.check_grid_centred(task.perturb)
+    params = geometry.FingerParams.from_spec(task.finger)
+    geometry.check_finger_params(params, task.finger.cut)
+    engine = resolve_engine(task)
+    sc = scene_lib.build_scene(task)
+    perts, shape = grasp.grid_perturbations(task.perturb)
+    centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
+    batch = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], params)
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(perts), desc=f"grasps ({engine})", unit="grasp", disable=not progress)
+    if engine == "c":
+        snaps = grasp.simulate_c(sc, task, batch, perts, num_threads=task.engine.num_threads,
+                                 chunk=256, progress=bar.update)
+    else:
+        from mujoco import mjx
+
+        mx = mjx.put_model(sc.model, impl=task.engine.impl)
+        bm, axes = scene_lib.apply_designs_mjx(mx, sc, jax.tree_util.tree_map(jnp.asarray, batch))
+        fn = jax.jit(lambda m, p: grasp.simulate_mjx(m, axes, sc, task, p))
+        chunk = 8192
+        parts = []
+        for s in range(0, len(perts), chunk):
+            p = perts[s : s + chunk]
+            pad = chunk - len(p) if len(perts) > chunk else 0
+            res = fn(bm, jnp.asarray(np.concatenate([p, np.zeros((pad, 3), np.float32)])))
+            parts.append(jax.tree_util.tree_map(lambda x, n=len(p): np.asarray(x)[:, :n], res))
+            bar.update(len(p))
+        snaps = grasp.Snapshots(*(np.concatenate(xs, axis=1) for xs in zip(*parts, strict=True)))
+    bar.close()
+    sim_s = time.perf_counter() - t0
+    outc = grasp.classify(sc, task, snaps, batch.stroke, nominal=centre)
+    am = grasp.alignment_metrics(outc, perts)
+    box = np.asarray(grasp.capability_box(np.asarray(outc.aligned).reshape((1,) + shape),
+                                          task.perturb))[0]
+    status = np.asarray(outc.status)[0]
+    counts = {s.name.lower(): int((status == s).sum()) for s in grasp.Status}
+    blank = float(params.length * params.width * params.depth)
+    metrics = {
+        "engine": engine,
+        "num_grasps": int(len(perts)),
+        "simulation_s": sim_s,
+        "success_rate": float(am.success_rate[0]),
+        "alignment_rate": float(am.alignment_rate[0]),
+        "variance_alignment": float(am.variance_alignment[0]),
+        "sigma_pos_mm": float(am.sigma_pos_m[0]) * 1e3,
+        "sigma_ang_deg": math.degrees(float(am.sigma_ang_rad[0])),
+        "capability_box": {
+            "dx_mm": float(box[0]) * 1e3,
+            "dy_mm": float(box[1]) * 1e3,
+            "dtheta_deg": math.degrees(float(box[2])),
+        },
+        "status_counts": counts,
+        "nominal_in_hand": {
+            "x_mm": float(outc.in_hand[0, centre, 0]) * 1e3,
+            "y_mm": float(outc.in_hand[0, centre, 1]) * 1e3,
+            "theta_deg": math.degrees(float(outc.in_hand[0, centre, 2])),
+        },
+        "finger": {
+            "volume_mm3": float(geometry.finger_volume(params, task.finger.cut)) * 1e9,
+            "volume_index": float(geometry.volume_index(params, task.finger.cut, 2 * blank)),
+            "stress_index": float(geometry.stress_index(params, task.finger.cut,
+                                                        task.align.stress_limit_mpa * 1e6)),
+        },
+        "config": task_to_dict(task),
+    }
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    err = np.asarray(outc.error)[0]
+    rows = ["dx_mm,dy_mm,dtheta_deg,status,aligned,err_x_mm,err_y_mm,err_theta_deg"]
+    for p, s, a, e in zip(perts, status, np.asarray(outc.aligned)[0], err, strict=True):
+        rows.append(f"{p[0] * 1e3:.4f},{p[1] * 1e3:.4f},{math.degrees(p[2]):.4f},"
+                    f"{grasp.Status(int(s)).name.lower()},{int(a)},{e[0] * 1e3:.4f},"
+                    f"{e[1] * 1e3:.4f},{math.degrees(e[2]):.4f}")
+    (out / "outcomes.csv").write_text("\n".join(rows) + "\n")
+    _plot_outcome_map(
+        out / "outcome_map.png", np.asarray(outc.aligned)[0], status, shape, task.perturb, box,
+        f"{task.finger.cut} finger: aligned {metrics['alignment_rate']:.1%}, box "
+        f"+-{box[0] * 1e3:.1f} mm x +-{box[1] * 1e3:.1f} mm x +-{math.degrees(box[2]):.1f} deg",
+    )
+    geometry.export_finger_stl(params, task.finger.cut, out / "finger.stl", units="mm")
+    return metrics
