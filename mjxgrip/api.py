@@ -126,11 +126,20 @@ def _runtime_model(task: TaskSpec):
             per_template_s=jnp.float32(al.runtime_per_template_s),
             label="config",
         )
+    from scipy.optimize import nnls
+
     from mjxgrip.vision.report import measure_runtime
 
+    # Four template counts, a line fitted with non-negative slope and intercept: on a loaded
+    # machine an unconstrained fit of a few noisy timings can come out with a negative slope.
     images, _ = vision.render_scene_set(jax.random.key(spec.seed + 1), task, spec.runtime_images)
-    rt = measure_runtime(task, (20.0, 10.0, 5.0), np.asarray(images), backends=("jax",), repeats=2)
-    return vision.runtime_model_from_dict(rt["jax_model"])
+    rt = measure_runtime(task, (20.0, 10.0, 5.0, 2.5), np.asarray(images), backends=("jax",),
+                         repeats=3)
+    n = np.asarray(rt["num_templates"], np.float64)
+    t = np.asarray(rt["jax_s"], np.float64)
+    (icpt, slope), _ = nnls(np.stack([np.ones_like(n), n], -1), t)
+    label = rt.get("jax_model", {}).get("label", "jax")
+    return vision.RuntimeModel(jnp.float32(icpt), jnp.float32(slope), label=f"{label} (measured)")
 
 
 @functools.lru_cache(maxsize=8)
@@ -416,7 +425,10 @@ def align_report(
 
     Writes into `out_dir`: `outcome_map.png` (fraction aligned over dx x dtheta with the
     capability box, outcome classes at dx = 0), `outcomes.csv` (every grid grasp),
-    `metrics.json` (all metrics and the resolved config), `finger.stl` (mm).
+    `metrics.json` (all metrics and the resolved config), `finger.stl` (mm). With
+    `finger.kind = "imprint"` the two fingers differ: `finger_left.stl` and `finger_right.stl`
+    (mm, each in its finger frame) replace `finger.stl`, and metrics.json gains an "imprint"
+    block (pieces, volumes, decomposition deviations per finger).
 
     Returns:
       The metrics dict written to metrics.json.
@@ -427,9 +439,14 @@ def align_report(
     out.mkdir(parents=True, exist_ok=True)
     grasp.check_grid_centred(task.perturb)
     params = geometry.FingerParams.from_spec(task.finger)
-    geometry.check_finger_params(params, task.finger.cut)
+    imprint = task.finger.kind == "imprint"
+    # an imprint finger has no cut-out parameters; its blank, jaw and force bounds still apply
+    geometry.check_finger_params(params, "flat" if imprint else task.finger.cut)
     engine = resolve_engine(task)
-    sc = scene_lib.build_scene(task)
+    if imprint:
+        sc, fingers = scene_lib.build_imprint_scene(task)
+    else:
+        sc = scene_lib.build_scene(task)
     perts, shape = grasp.grid_perturbations(task.perturb)
     centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
     batch = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], params)
@@ -490,6 +507,8 @@ def align_report(
         },
         "config": task_to_dict(task),
     }
+    if imprint:
+        metrics["finger"], metrics["imprint"] = scene_lib.imprint_metrics(task, fingers)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     err = np.asarray(outc.error)[0]
     rows = ["dx_mm,dy_mm,dtheta_deg,status,aligned,err_x_mm,err_y_mm,err_theta_deg"]
@@ -500,8 +519,12 @@ def align_report(
     (out / "outcomes.csv").write_text("\n".join(rows) + "\n")
     _plot_outcome_map(
         out / "outcome_map.png", np.asarray(outc.aligned)[0], status, shape, task.perturb, box,
-        f"{task.finger.cut} finger: aligned {metrics['alignment_rate']:.1%}, box "
+        f"{'imprint' if imprint else task.finger.cut} finger: aligned "
+        f"{metrics['alignment_rate']:.1%}, box "
         f"+-{box[0] * 1e3:.1f} mm x +-{box[1] * 1e3:.1f} mm x +-{math.degrees(box[2]):.1f} deg",
     )
-    geometry.export_finger_stl(params, task.finger.cut, out / "finger.stl", units="mm")
+    if imprint:
+        scene_lib.export_imprint_stls(fingers, out, units="mm")
+    else:
+        geometry.export_finger_stl(params, task.finger.cut, out / "finger.stl", units="mm")
     return metrics

@@ -98,9 +98,38 @@ class FingerSpec:
     jawdist_mm: float = 0.0
     stroke_mm: float = 50.0
     force_n: float = 20.0
+    # kind = "imprint": the cut-out is the part's imprint in the blank length x width x depth
+    # (mjxgrip.imprint; `cut` and the cut-out parameters above are then unused). The part's end
+    # sits press_depth_mm deep at the seat; the imprint is grown by clearance_mm and swept over
+    # +-sweep_theta_deg (num_sweep_theta samples) withdrawn up to sweep_z_mm along the closing
+    # axis (num_sweep_z levels) for a lead-in; bounded by max_pieces convex pieces of at most
+    # max_piece_vertices vertices. The default lead-in (+-10 deg over 3 mm) keeps the funnel's
+    # walls steeper than the friction angle of friction_finger = 0.8 (see docs/IMPRINT.md).
+    kind: str = "param"  # "param" (the parametrized cut-out) or "imprint"
+    press_depth_mm: float = 3.0
+    clearance_mm: float = 0.1
+    sweep_theta_deg: float = 10.0
+    num_sweep_theta: int = 5
+    sweep_z_mm: float = 3.0
+    num_sweep_z: int = 3
+    max_pieces: int = 24
+    max_piece_vertices: int = 32
 
     def __post_init__(self):
         _check_choice("finger", "cut", self.cut, ("flat", "v", "flat_v", "trapezoid"))
+        _check_choice("finger", "kind", self.kind, ("param", "imprint"))
+        if not (isinstance(self.press_depth_mm, int | float) and self.press_depth_mm > 0):
+            raise ConfigError(
+                f"finger.press_depth_mm = {self.press_depth_mm!r} is out of range: allowed (0, 50]"
+            )
+        _check_range("finger", "press_depth_mm", self.press_depth_mm, 0.0, 50.0)
+        _check_range("finger", "clearance_mm", self.clearance_mm, 0.0, 5.0)
+        _check_range("finger", "sweep_theta_deg", self.sweep_theta_deg, 0.0, 90.0)
+        _check_range("finger", "num_sweep_theta", self.num_sweep_theta, 1, 65)
+        _check_range("finger", "sweep_z_mm", self.sweep_z_mm, 0.0, 50.0)
+        _check_range("finger", "num_sweep_z", self.num_sweep_z, 1, 32)
+        _check_range("finger", "max_pieces", self.max_pieces, 1, 64)
+        _check_range("finger", "max_piece_vertices", self.max_piece_vertices, 8, 256)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -392,6 +421,52 @@ class OptimizeSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class ParallelSpec:
+    """Devices and processes (owned by mjxgrip.parallel).
+
+    `devices`: "auto" = every device of every process; "single" = this process's first device
+    (no sharding); or a count "N" (N devices; over several processes N must be a multiple of the
+    process count, taking N / num_processes devices from each). A TOML integer is not accepted
+    here: write `devices = "2"`.
+    Processes: `coordinator_address` ("host:port" of process 0), `num_processes` and `process_id`
+    are detected when left at "", 0 and -1 (JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES /
+    JAX_PROCESS_ID, then SLURM, then Open MPI; none found = one process). -1, not 0, means
+    "detect" for `process_id` because 0 is a valid id.
+    """
+
+    devices: str = "auto"
+    coordinator_address: str = ""
+    num_processes: int = 0
+    process_id: int = -1
+    timeout_s: int = 300  # how long processes wait for each other at initialization
+
+    def __post_init__(self):
+        devices = self.devices
+        if isinstance(devices, int) and not isinstance(devices, bool):
+            object.__setattr__(self, "devices", devices := str(devices))
+        if not (
+            isinstance(devices, str)
+            and (devices in ("auto", "single") or (devices.isdigit() and int(devices) >= 1))
+        ):
+            raise ConfigError(
+                f"parallel.devices = {devices!r} is not allowed: choose 'auto', 'single' or a "
+                "device count >= 1 (as a string, e.g. '2')"
+            )
+        addr = self.coordinator_address
+        if addr:
+            host, _, port = addr.rpartition(":")
+            if not (host and port.isdigit() and 1 <= int(port) <= 65535):
+                raise ConfigError(
+                    f"parallel.coordinator_address = {addr!r} must be 'host:port' with a port in "
+                    "[1, 65535], or '' to detect it"
+                )
+        _check_range("parallel", "num_processes", self.num_processes, 0, 100_000)
+        hi = self.num_processes - 1 if self.num_processes else 99_999
+        _check_range("parallel", "process_id", self.process_id, -1, hi)
+        _check_range("parallel", "timeout_s", self.timeout_s, 1, 86_400)
+
+
+@dataclasses.dataclass(frozen=True)
 class TaskSpec:
     """The whole task. `TaskSpec()` is the built-in default task."""
 
@@ -513,13 +588,16 @@ def load_task(path: str | Path | None = None, overrides: Sequence[str] = ()) -> 
     """Load a task: defaults, then the TOML file at `path` (overrides only), then `overrides`.
 
     Args:
-      path: a TOML file, or the name of a built-in preset, or None for the default task.
+      path: a TOML file, or the name of a built-in preset, or None for the built-in default
+        task (`configs/default.toml` on top of the code defaults).
       overrides: `section.key=value` strings applied last.
 
     Raises:
       ConfigError: missing file, bad TOML, unknown section/key, or a value out of range.
     """
     task = TaskSpec()
+    if path is None:  # the built-in default task: the code defaults + configs/default.toml
+        path = builtin_config("default")
     if path is not None:
         p = Path(path)
         if not p.exists() and p.suffix == "" and "/" not in str(path):

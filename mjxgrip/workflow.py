@@ -1,0 +1,322 @@
+"""`mjxgrip run`: the paper's Fig. 2 workflow end to end.
+
+1. Evaluate the initial finger and vision settings (`evaluate_batch`).
+2. Answer "can compensate?": does the finger align the grasps perturbed by that vision setting's
+   errors at the task's target rate?
+3. If not, optimize finger and vision parameters jointly with CMA-ES (`mjxgrip.optimize`): the
+   lowest vision runtime whose error the fingers compensate, subject to manufacturability.
+4. Write a report folder: report.json (everything, including the resolved config),
+   optimization.json + checkpoint.npz (resumable), finger_optimized.stl, fig1_overlay.png (vision
+   error cloud on the alignment map), fig3_quantization.png, convergence.png, pareto.png and
+   summary.txt.
+
+The search space is the unit cube over `optimize.finger_params` (mapped linearly onto
+`geometry.PARAM_BOUNDS`) plus the rotation step (onto [vision.table_step_deg,
+optimize.max_theta_step_deg]); the other finger parameters stay at the task's values.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjxgrip import api, geometry, grasp, optimize
+from mjxgrip.config import TaskSpec, apply_overrides, builtin_config, task_to_dict
+
+__all__ = ["unit_to_design", "design_to_unit", "JointObjective", "cpu_budget", "run"]
+
+
+def _space(task: TaskSpec) -> list[tuple[str, float, float]]:
+    names = [(n, *geometry.PARAM_BOUNDS[n]) for n in task.optimize.finger_params]
+    lo, hi = api._step_bounds(task)
+    return names + [("theta_step", lo, hi)]
+
+
+def unit_to_design(unit: jax.Array, task: TaskSpec) -> api.Design:
+    """Map unit-cube parameters (pop, n) to a `Design` batch (pure jnp)."""
+    space = _space(task)
+    base = geometry.FingerParams.from_spec(task.finger)
+    pop = unit.shape[0]
+    vals = {n: lo + unit[:, i] * (hi - lo) for i, (n, lo, hi) in enumerate(space)}
+    finger = geometry.FingerParams(
+        **{
+            f: vals.get(f, jnp.full((pop,), getattr(base, f), jnp.float32)).astype(jnp.float32)
+            for f in geometry.FingerParams._fields
+        }
+    )
+    return api.Design(finger, api.VisionParams(vals["theta_step"].astype(jnp.float32)))
+
+
+def design_to_unit(design: api.Design, task: TaskSpec) -> np.ndarray:
+    """Inverse of `unit_to_design` for a batch-1 design (host), clipped into [0, 1]."""
+    out = []
+    for n, lo, hi in _space(task):
+        v = design.vision.theta_step_rad if n == "theta_step" else getattr(design.finger, n)
+        out.append((float(np.asarray(v).reshape(-1)[0]) - lo) / (hi - lo))
+    return np.clip(np.asarray(out, np.float32), 0.0, 1.0)
+
+
+class JointObjective:
+    """The CMA-ES objective for a task: unit params (pop, n) -> (joint objective, metrics).
+
+    Hashable by its task, so the optimizer's compiled generation step is cached per task.
+    """
+
+    def __init__(self, task: TaskSpec):
+        self.task = task
+
+    def __hash__(self):
+        return hash(("JointObjective", self.task))
+
+    def __eq__(self, other):
+        return isinstance(other, JointObjective) and other.task == self.task
+
+    def __call__(self, key, unit):
+        design = unit_to_design(unit, self.task)
+        m = api.evaluate_batch(key, design, task=self.task)
+        return m.objective, m._asdict()
+
+
+def cpu_budget(task: TaskSpec, *, preset_given: bool) -> tuple[TaskSpec, str | None]:
+    """On a machine without a GPU, size the default run to the CPU (the `cpu` preset)."""
+    if api.resolve_engine(task) != "c" or preset_given:
+        return task, None
+    import tomllib
+
+    data = tomllib.loads(builtin_config("cpu").read_text())
+    sized = apply_overrides(task, data)
+    msg = (
+        "no GPU found: running the CPU budget (configs/cpu.toml: "
+        f"{sized.optimize.num_generations} generations x {population(sized)} designs x "
+        f"{num_grasps(sized)} grasps on C MuJoCo, {sized.align.num_vision_scenes} vision scenes); "
+        "pass a config (e.g. `mjxgrip run default`) for the full budget"
+    )
+    return sized, msg
+
+
+def population(task: TaskSpec) -> int:
+    return optimize.population_size(task.optimize, len(_space(task)))
+
+
+def num_grasps(task: TaskSpec) -> int:
+    return int(np.prod([a[2] for a in (task.perturb.x_mm, task.perturb.y_mm,
+                                       task.perturb.theta_deg)])) + task.align.num_compensation_grasps
+
+
+def _metrics_dict(m: api.Metrics, i: int = 0) -> dict[str, Any]:
+    d = {k: np.asarray(v)[i].tolist() for k, v in m._asdict().items()}
+    box = d.pop("capability_box")
+    d["capability_box"] = {"dx_mm": box[0] * 1e3, "dy_mm": box[1] * 1e3,
+                           "dtheta_deg": math.degrees(box[2])}
+    d["theta_step_deg"] = None
+    d["vision_angle_std_deg"] = math.degrees(d["vision_angle_std_rad"])
+    d["vision_pos_std_mm"] = d["vision_pos_std_m"] * 1e3
+    d["runtime_ms"] = d["runtime_s"] * 1e3
+    return d
+
+
+def _design_dict(design: api.Design, task: TaskSpec) -> dict[str, Any]:
+    f = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], design.finger)
+    out = geometry.FingerParams(*[float(x) for x in f]).to_spec_dict()
+    out["theta_step_deg"] = math.degrees(float(np.asarray(design.vision.theta_step_rad)[0]))
+    out["cut"] = task.finger.cut
+    return out
+
+
+def _grid_outcomes(task: TaskSpec, design: api.Design, extra: np.ndarray) -> grasp.Outcomes:
+    """Host-side outcomes of one design over the grid plus `extra` perturbations (for figures)."""
+    ctx = api.task_context(task)
+    perts = jnp.asarray(np.concatenate([ctx.grid, extra]))[None]
+    snaps = jax.jit(lambda f, p: api._rollouts(ctx, f, p))(design.finger, perts)
+    out = grasp.classify(ctx.scene, task, snaps, design.finger.stroke, nominal=ctx.centre)
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[0], out)
+
+
+def _fig1(path: Path, task: TaskSpec, design: api.Design, title: str) -> dict:
+    """Fig. 1 style: the vision error cloud (as grasp perturbations) on the alignment map."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mjxgrip import vision
+
+    ctx = api.task_context(task)
+    step = jnp.asarray(design.vision.theta_step_rad)[0]
+    errors = vision.errors_for_step(ctx.table, step)
+    vis = np.asarray(api._vision_perturbations(jax.random.key(0), ctx, errors,
+                                              task.align.num_compensation_grasps))
+    out = _grid_outcomes(task, design, vis)
+    g = ctx.grid.shape[0]
+    shape = ctx.grid_shape
+    xs, ys, ts = grasp._grid_axes(task.perturb)
+    al = out.aligned[:g].reshape(shape)[shape[0] // 2]  # (ny, nt) at dx = 0
+    fig, ax = plt.subplots(figsize=(7, 5))
+    dy = (ys[1] - ys[0]) * 1e3 / 2 if len(ys) > 1 else 0.5
+    dt = math.degrees(ts[1] - ts[0]) / 2 if len(ts) > 1 else 0.5
+    ax.imshow(al.astype(float), origin="lower", aspect="auto", cmap="Blues", vmin=0, vmax=1.4,
+              extent=[math.degrees(ts[0]) - dt, math.degrees(ts[-1]) + dt,
+                      ys[0] * 1e3 - dy, ys[-1] * 1e3 + dy])
+    va = out.aligned[g:]
+    ax.scatter(np.degrees(vis[:, 2]), vis[:, 1] * 1e3, s=6, c=np.where(va, "tab:red", "black"),
+               alpha=0.6, label="vision errors as grasp perturbations (black: not aligned)")
+    ax.set_xlabel("dtheta [deg]")
+    ax.set_ylabel("dy [mm]")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return {"compensation_rate_plotted": float(va.mean())}
+
+
+def _fig3(path: Path, task: TaskSpec, chosen_deg: list[tuple[str, float]]) -> list[dict]:
+    """The paper's Fig. 3 from the vision table: angle-error std and runtime vs quantization."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mjxgrip import vision
+
+    ctx = api.task_context(task)
+    lo, hi = api._step_bounds(task)
+    steps = np.geomspace(max(lo, math.radians(0.5)), hi, 12).astype(np.float32)
+    fn = jax.jit(jax.vmap(lambda s: api._vision_stats(ctx.table,
+                                                      vision.errors_for_step(ctx.table, s), s)))
+    stats = fn(jnp.asarray(steps))
+    num = vision.num_templates_for_step(jnp.asarray(steps), ctx.table.range_rad)
+    runtime = np.asarray(vision.predict_runtime_s(ctx.runtime_model, num))
+    rows = [
+        {"theta_step_deg": math.degrees(float(s)), "num_templates": int(n),
+         "angle_std_deg": math.degrees(float(a)), "pos_std_mm": float(p) * 1e3,
+         "gross_rate": float(g), "runtime_ms": float(r) * 1e3}
+        for s, n, a, p, g, r in zip(steps, np.asarray(num), *(np.asarray(x) for x in
+                                                               (stats[0], stats[1], stats[4])),
+                                    runtime, strict=True)
+    ]
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ax.plot([r["num_templates"] for r in rows], [r["runtime_ms"] for r in rows], "o-",
+            color="tab:blue", label=f"runtime ({ctx.runtime_model.label or 'model'})")
+    ax.set_xscale("log")
+    ax.set_xlabel("templates N (rotation range / step)")
+    ax.set_ylabel("runtime per pick [ms]", color="tab:blue")
+    ax2 = ax.twinx()
+    ax2.plot([r["num_templates"] for r in rows], [r["angle_std_deg"] for r in rows], "s-",
+             color="tab:red", label="angle error std")
+    ax2.set_ylabel("angle error std [deg]", color="tab:red")
+    for label, deg in chosen_deg:
+        n = float(vision.num_templates_for_step(jnp.float32(math.radians(deg)),
+                                                ctx.table.range_rad))
+        ax.axvline(n, ls="--", color="gray")
+        ax.text(n, ax.get_ylim()[1], f" {label}: {deg:.2f} deg", rotation=90, va="top",
+                fontsize=7)
+    ax.set_title("vision: runtime and angle error against the rotation quantization")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return rows
+
+
+def run(
+    task: TaskSpec,
+    out_dir: str | Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    preset_given: bool = True,
+) -> dict[str, Any]:
+    """Run the workflow; returns the report dict (also written to out_dir/report.json)."""
+    t_start = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    task, budget_msg = cpu_budget(task, preset_given=preset_given)
+    if budget_msg:
+        print(budget_msg, flush=True)
+    init = api.initial_design(task)
+    api.check_design(init, task)
+    print(f"preparing the task (engine {api.resolve_engine(task)}: scene, vision table of "
+          f"{task.align.num_vision_scenes} scenes, runtime model)...", flush=True)
+    t0 = time.perf_counter()
+    api.task_context(task)
+    prep_s = time.perf_counter() - t0
+
+    objective = JointObjective(task)
+    x0 = design_to_unit(init, task)
+    names = [n for n, _, _ in _space(task)]
+    res = optimize.run_workflow(task, out, evaluate=objective, x0=x0, param_names=names,
+                                resume=resume, progress=progress)
+    best = unit_to_design(jnp.asarray(res.best_unit)[None], task)
+    eval_key = optimize.generation_keys(jax.random.key(task.optimize.seed), 0)[1]
+    final_m = jax.jit(lambda k, d: api.evaluate_batch(k, d, task=task))(eval_key, best)
+    init_m = jax.jit(lambda k, d: api.evaluate_batch(k, d, task=task))(eval_key, init)
+    target = task.align.target_rate
+    init_d, final_d = _metrics_dict(init_m), _metrics_dict(final_m)
+    init_design, final_design = _design_dict(init, task), _design_dict(best, task)
+    init_d["theta_step_deg"] = init_design["theta_step_deg"]
+    final_d["theta_step_deg"] = final_design["theta_step_deg"]
+    can_init = init_d["compensation_rate"] >= target
+    can_final = final_d["compensation_rate"] >= target
+
+    geometry.export_finger_stl(best.finger._replace(
+        **{k: v[0] for k, v in best.finger._asdict().items()}), task.finger.cut,
+        out / "finger_optimized.stl", units="mm")
+    fig1 = _fig1(out / "fig1_overlay.png", task, best,
+                 f"optimized: step {final_design['theta_step_deg']:.2f} deg, compensation "
+                 f"{final_d['compensation_rate']:.1%} (target {target:.0%})")
+    fig3 = _fig3(out / "fig3_quantization.png", task,
+                 [("initial", init_design["theta_step_deg"]),
+                  ("optimized", final_design["theta_step_deg"])])
+    lines = [
+        "mjxgrip run: joint finger + vision design",
+        f"task: part {task.part.kind}, finger cut {task.finger.cut}, target compensation "
+        f"{target:.1%}, engine {api.resolve_engine(task)}",
+        f"initial: step {init_design['theta_step_deg']:.2f} deg ({init_d['num_templates']:.0f} "
+        f"templates, {init_d['runtime_ms']:.2f} ms), vision angle std "
+        f"{init_d['vision_angle_std_deg']:.2f} deg, compensation {init_d['compensation_rate']:.1%}"
+        f" -> can compensate: {'YES' if can_init else 'NO'}",
+    ]
+    if res.history:
+        lines.append(
+            f"optimized ({len(res.history)} generations x {population(task)} designs x "
+            f"{num_grasps(task)} grasps): step {final_design['theta_step_deg']:.2f} deg "
+            f"({final_d['num_templates']:.0f} templates, {final_d['runtime_ms']:.2f} ms), "
+            f"compensation {final_d['compensation_rate']:.1%} -> can compensate: "
+            f"{'YES' if can_final else 'NO'}; stress index {final_d['stress_index']:.2f}, "
+            f"sane {bool(final_d['sane'])}"
+        )
+        lines.append("optimized finger: " + ", ".join(
+            f"{k}={final_design[k]:.4g}" for k in final_design
+            if any(k.startswith(n) for n in task.optimize.finger_params)))
+    else:
+        lines.append("the initial design already compensates: no optimization needed")
+    if budget_msg:
+        lines.append(budget_msg)
+    wall = time.perf_counter() - t_start
+    lines.append(f"wall time {wall:.0f} s (task preparation {prep_s:.0f} s)")
+    summary = "\n".join(lines)
+    report = {
+        "decision": {"can_compensate_initially": can_init, "can_compensate_final": can_final,
+                     "target_rate": target, "optimized": bool(res.history)},
+        "initial": {"design": init_design, "metrics": init_d},
+        "final": {"design": final_design, "metrics": final_d},
+        "fig1": fig1,
+        "fig3_quantization": fig3,
+        "optimization": {"json": res.paths.get("json"), "generations": len(res.history),
+                         "population": population(task), "grasps_per_design": num_grasps(task),
+                         "resumed_from": res.resumed_from, "pareto_front": res.pareto},
+        "budget": budget_msg,
+        "timing_s": {"wall": wall, "task_preparation": prep_s},
+        "config": task_to_dict(task),
+        "summary_text": summary,
+    }
+    (out / "report.json").write_text(json.dumps(optimize._jsonable(report), indent=1))
+    (out / "summary.txt").write_text(summary + "\n")
+    return report

@@ -1,0 +1,155 @@
+"""evaluate_batch contract tests and the `mjxgrip run` workflow on the smoke task (CPU, C engine)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjxgrip import api, config, workflow
+
+DEG = math.pi / 180
+
+
+@pytest.fixture(scope="module")
+def task():
+    return config.load_task("smoke")
+
+
+@pytest.fixture(scope="module")
+def ctx(task):
+    return api.task_context(task)
+
+
+@pytest.fixture(scope="module")
+def traced():
+    return []
+
+
+@pytest.fixture(scope="module")
+def evaluate(task, traced):
+    def fn(key, design):
+        traced.append(1)
+        return api.evaluate_batch(key, design, task=task)
+
+    return jax.jit(fn)
+
+
+def _designs(task, cutdepths_mm, steps_deg):
+    ds = []
+    for c, s in zip(cutdepths_mm, steps_deg, strict=True):
+        t = dataclasses.replace(
+            task,
+            finger=dataclasses.replace(task.finger, cutdepth_mm=c),
+            vision=dataclasses.replace(task.vision, theta_step_deg=s),
+        )
+        ds.append(api.initial_design(t))
+    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *ds)
+
+
+def test_evaluate_batch_shapes_finite_and_one_trace(task, ctx, evaluate, traced):
+    d = _designs(task, [4.5, 0.0, 3.0, 4.0], [2.0, 20.0, 5.0, 10.0])
+    m = evaluate(jax.random.key(0), d)
+    m2 = evaluate(jax.random.key(1), _designs(task, [4.0, 1.0, 2.0, 4.5], [3.0, 4.0, 6.0, 8.0]))
+    assert len(traced) == 1  # new designs and a new key: no retrace
+    for name, v in m._asdict().items():
+        v = np.asarray(v)
+        assert v.shape[0] == 4, name
+        assert np.all(np.isfinite(v)), name
+    assert np.asarray(m.capability_box).shape == (4, 3)
+    assert not np.array_equal(np.asarray(m.objective), np.asarray(m2.objective))
+    # Physics and vision facts the metrics must show:
+    # a deep V-groove aligns better than a flat finger over the grid,
+    assert float(m.alignment_rate[0]) > float(m.alignment_rate[1]) + 0.2
+    # finer quantization: more templates, higher predicted runtime, smaller angle error std.
+    nt, rt, sd = (np.asarray(x) for x in (m.num_templates, m.runtime_s, m.vision_angle_std_rad))
+    assert nt[0] > nt[2] > nt[3] > nt[1]
+    assert rt[0] > rt[2] > rt[3] > rt[1]
+    assert sd[0] < sd[1]
+    assert np.all((np.asarray(m.compensation_rate) >= 0) & (np.asarray(m.compensation_rate) <= 1))
+
+
+def test_evaluate_batch_deterministic_and_common_random_numbers(task, evaluate):
+    d = _designs(task, [4.5, 4.5], [5.0, 5.0])
+    a = evaluate(jax.random.key(7), d)
+    b = evaluate(jax.random.key(7), d)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # two identical designs in one batch see the same draws: identical metrics
+    np.testing.assert_array_equal(np.asarray(a.compensation_rate)[0], np.asarray(a.compensation_rate)[1])
+
+
+def test_evaluate_batch_under_vmap_and_scan(task):
+    d = _designs(task, [4.5, 0.0], [5.0, 20.0])
+    keys = jax.random.split(jax.random.key(3), 2)
+    f = lambda k, dd: api.evaluate_batch(k, dd, task=task)  # noqa: E731
+    stacked = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), d)
+    vm = jax.jit(jax.vmap(f))(keys, stacked)
+    assert np.asarray(vm.objective).shape == (2, 2)
+
+    def body(c, k):
+        return c, f(k, d).objective
+
+    _, sc = jax.jit(lambda ks: jax.lax.scan(body, 0, ks))(keys)
+    np.testing.assert_allclose(np.asarray(sc), np.asarray(vm.objective), rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "field,value,match",
+    [
+        ("cutdepth", float("nan"), "cutdepth"),
+        ("tcpoffset", 0.5, "tcpoffset"),
+        ("force", -1.0, "force"),
+    ],
+)
+def test_bad_designs_raise_naming_the_field(task, field, value, match):
+    d = api.initial_design(task)
+    bad = d._replace(finger=d.finger._replace(**{field: jnp.full((1,), value, jnp.float32)}))
+    with pytest.raises(ValueError, match=match):
+        api.check_design(bad, task)
+
+
+def test_bad_design_shapes_and_steps(task):
+    d = api.initial_design(task)
+    with pytest.raises(ValueError, match="theta_step_rad"):
+        api.check_design(d._replace(vision=api.VisionParams(jnp.full((1,), 1.5))), task)
+    with pytest.raises(ValueError, match="shape"):
+        api.check_design(d._replace(vision=api.VisionParams(jnp.full((2,), 0.1))), task)
+    with pytest.raises(TypeError, match="Design"):
+        api.check_design({"finger": d.finger}, task)
+
+
+def test_unit_design_roundtrip(task):
+    d = api.initial_design(task)
+    u = workflow.design_to_unit(d, task)
+    d2 = workflow.unit_to_design(jnp.asarray(u)[None], task)
+    for a, b in zip(jax.tree_util.tree_leaves(d), jax.tree_util.tree_leaves(d2), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+
+
+def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp_path):
+    """Flat finger + 20 deg quantization: reported as unable to compensate; CMA-ES improves it."""
+    t = dataclasses.replace(
+        task,
+        finger=dataclasses.replace(task.finger, cutdepth_mm=0.0),
+        vision=dataclasses.replace(task.vision, theta_step_deg=20.0),
+        optimize=dataclasses.replace(task.optimize, num_generations=3, population=6),
+    )
+    rep = workflow.run(t, tmp_path, progress=False)
+    assert rep["decision"]["can_compensate_initially"] is False
+    assert rep["decision"]["optimized"] is True
+    opt = json.loads((tmp_path / "optimization.json").read_text())
+    assert opt["best"]["fitness"] < opt["initial"]["fitness"]
+    assert rep["final"]["metrics"]["compensation_rate"] > rep["initial"]["metrics"]["compensation_rate"]
+    for f in ("report.json", "summary.txt", "finger_optimized.stl", "fig1_overlay.png",
+              "fig3_quantization.png", "convergence.png", "checkpoint.npz"):
+        assert (tmp_path / f).stat().st_size > 0, f
+    assert "can compensate: NO" in (tmp_path / "summary.txt").read_text()
+    # resume of a finished run re-evaluates nothing and reports the same result
+    rep2 = workflow.run(t, tmp_path, progress=False, resume=True)
+    assert rep2["final"]["design"] == rep["final"]["design"]
