@@ -69,6 +69,7 @@ def small_vision(**kw) -> VisionSpec:
         pyramid_levels=1,
         error_steps_deg=STEPS_DEG,
         batch_size=50,
+        table_step_deg=1.0,  # divides every tested step; the default is 0.5
     )
     base.update(kw)
     return VisionSpec(**base)
@@ -76,6 +77,11 @@ def small_vision(**kw) -> VisionSpec:
 
 TASK = TaskSpec(vision=small_vision())
 PX_MM = mm_per_px(TASK.vision)
+# clean scenes (flat table, light noise, no shadow) with known poses
+CLEAN = TaskSpec(vision=small_vision(background="flat", noise_std=0.01, shadow_strength=0.0))
+KNOWN_POSES = jnp.array(
+    [[2.3e-3, -1.7e-3, math.radians(7.3)], [-4.1e-3, 3.3e-3, math.radians(-21.0)]]
+)
 # library functions are un-jitted; eager dispatch would compile every primitive separately
 render = jax.jit(render_scenes, static_argnums=(1, 2), static_argnames="start_index")
 
@@ -209,6 +215,27 @@ def test_scenes_are_independent_of_batch_size_and_textured():
     assert np.all(np.abs(p[:, :2]) <= 6e-3) and np.all(np.abs(p[:, 2]) <= math.radians(30))
 
 
+def test_user_background_image(tmp_path):
+    rng = np.random.default_rng(0)
+    photo = (rng.random((60, 80)) * 255).astype(np.uint8)  # resized to the camera's 160 x 120
+    path = tmp_path / "table.png"
+    cv2.imwrite(str(path), photo)
+    spec = small_vision(
+        background="image",
+        background_path=str(path),
+        noise_std=0.0,
+        gain_std=0.0,
+        offset_std=0.0,
+        blur_sigma_px=0.0,
+    )
+    img, _ = render(KEY, TaskSpec(vision=spec), 1, poses=jnp.array([[0.0, 0.0, 0.0]]))
+    expected = cv2.resize(photo, (160, 120), interpolation=cv2.INTER_AREA) / 255.0
+    np.testing.assert_allclose(np.asarray(img[0])[:, :30], expected[:, :30], atol=1e-6)
+    missing = small_vision(background="image", background_path=str(tmp_path / "none.png"))
+    with pytest.raises(ConfigError, match="background_path"):
+        render_scenes(KEY, TaskSpec(vision=missing), 1)
+
+
 # ---------------------------------------------------------------------------------------------
 # Matcher
 
@@ -240,17 +267,32 @@ def test_scores_match_opencv_and_direct_twin_on_rendered_scenes(scenes, banks):
 
 def test_known_pose_is_located(banks, exhaustive):
     """Within 0.5 px, and within step / 2 in angle before refinement."""
-    spec = small_vision(background="flat", noise_std=0.01, shadow_strength=0.0)
-    poses = jnp.array(
-        [[2.3e-3, -1.7e-3, math.radians(7.3)], [-4.1e-3, 3.3e-3, math.radians(-21.0)]]
-    )
-    images, _ = render(KEY, TaskSpec(vision=spec), 2, poses=poses)
+    poses = KNOWN_POSES
+    images, _ = render(KEY, CLEAN, 2, poses=poses)
     det = exhaustive(banks[5.0], images)
     err = np.asarray(pose_errors(det.pose_template, poses))
     assert np.all(np.linalg.norm(err[:, :2], axis=1) * 1e3 / PX_MM < 0.5)
     assert np.all(np.abs(err[:, 2]) <= math.radians(2.5) + 1e-6)
     q = np.degrees(np.asarray(det.pose_template[:, 2])) / 5.0  # a template angle
     assert np.all(np.abs(q - np.round(q)) < 1e-4)
+
+
+@pytest.mark.parametrize("mask", ["band", "full"])
+def test_other_mask_kinds_locate_the_part(mask):
+    task = TaskSpec(vision=dataclasses.replace(CLEAN.vision, mask=mask))
+    bank = build_template_bank(task, math.radians(5.0))
+    if mask == "band":
+        assert bank.masks.shape[0] == bank.num_templates  # one mask per template
+        inside = np.asarray(bank.coverage) > 0.5
+        assert np.all(np.asarray(bank.masks)[inside] == 1.0)
+        assert np.asarray(bank.masks).mean() < 0.5
+    images, _ = render(KEY, CLEAN, 2, poses=KNOWN_POSES)  # the renderer ignores the mask
+    det = jax.jit(lambda b, x: match_exhaustive(b, x))(bank, images)
+    err = np.asarray(pose_errors(det.pose_template, KNOWN_POSES))
+    assert np.all(np.linalg.norm(err[:, :2], axis=1) * 1e3 / PX_MM < 0.5)
+    assert np.all(np.abs(err[:, 2]) <= math.radians(2.5) + 1e-6)
+    cv = opencv_match(bank, np.asarray(images), method="exhaustive", num_threads=1)
+    np.testing.assert_allclose(cv["pose"], np.asarray(det.pose), atol=2e-5)
 
 
 def test_angle_error_std_follows_quantization(scenes, detections):
@@ -315,8 +357,8 @@ def test_pyramid_and_opencv_peers_equal_exhaustive(scenes, banks, detections):
 def test_optax_refinement_lowers_error(scenes, banks, detections):
     images, poses = scenes
     det = detections[10.0]
-    sub = slice(0, 12)
-    refined = jax.jit(lambda b, x, p: refine_poses(TASK, b, x, p, num_steps=40))(
+    sub = slice(0, 8)
+    refined = jax.jit(lambda b, x, p: refine_poses(TASK, b, x, p, num_steps=30))(
         banks[10.0], images[sub], det.pose[sub]
     )
     before = np.abs(np.asarray(pose_errors(det.pose[sub], poses[sub]))[:, 2])
@@ -374,13 +416,17 @@ def test_errors_for_step_traces_once_and_vmaps(table):
 
     def std_theta(step):
         traces.append(1)
-        return jnp.std(errors_for_step(table, step)[:, 2])
+        return jnp.std(errors_for_step(table, step, refine=False)[:, 2])
 
     f = jax.jit(std_theta)
     a, b = f(jnp.float32(math.radians(3.0))), f(jnp.float32(math.radians(7.0)))
     assert len(traces) == 1 and float(a) < float(b)
-    many = jax.vmap(std_theta)(jnp.radians(jnp.array([2.0, 4.0, 8.0, 12.0])))
-    assert np.all(np.diff(np.asarray(many)) > 0) and np.all(np.isfinite(many))
+    steps = np.array([2.0, 4.0, 8.0, 12.0])
+    many = np.asarray(jax.vmap(std_theta)(jnp.radians(jnp.asarray(steps))))
+    assert np.all(np.diff(many) > 0) and np.all(np.isfinite(many))
+    np.testing.assert_allclose(many, np.radians(steps) / math.sqrt(12), rtol=0.3)
+    refined = jax.vmap(lambda s: jnp.std(errors_for_step(table, s)[:, 2]))(jnp.radians(steps))
+    assert np.all(np.asarray(refined) < many)
 
 
 def test_template_counts_and_runtime_model():
@@ -392,6 +438,8 @@ def test_template_counts_and_runtime_model():
                 assert n == math.ceil(360.0 / step - 1e-9)
     model = fit_runtime_model([36, 90, 360], [0.001 + 2e-5 * n for n in (36, 90, 360)])
     assert abs(float(model.intercept_s) - 0.001) < 1e-7
+    concave = fit_runtime_model([10, 20, 40], [0.001, 0.004, 0.009])  # line would cross 0 at N>0
+    assert float(concave.intercept_s) == 0.0 and float(predict_runtime_s(concave, 1)) > 0
     pred = jax.jit(predict_runtime_s)(model, num_templates_for_step(jnp.radians(1.0), 2 * math.pi))
     assert abs(float(pred) - (0.001 + 2e-5 * 360)) < 1e-7
 

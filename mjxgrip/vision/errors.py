@@ -317,7 +317,8 @@ class RuntimeModel:
 
 
 def fit_runtime_model(num_templates, runtime_s, *, label: str = "") -> RuntimeModel:
-    """Least-squares line through measured (N, seconds per image) points (host-side)."""
+    """Least-squares line through measured (N, seconds per image) points (host-side), with a
+    non-negative intercept and slope (so predictions are never negative)."""
     n = np.asarray(num_templates, np.float64)
     t = np.asarray(runtime_s, np.float64)
     if n.shape != t.shape or n.size < 1:
@@ -326,6 +327,9 @@ def fit_runtime_model(num_templates, runtime_s, *, label: str = "") -> RuntimeMo
         slope, icpt = float(np.mean(t / np.maximum(n, 1))), 0.0
     else:
         slope, icpt = np.polyfit(n, t, 1)
+        if icpt < 0:  # a runtime is never negative: refit through the origin
+            slope, icpt = float(np.dot(n, t) / np.dot(n, n)), 0.0
+    slope = max(float(slope), 0.0)
     return RuntimeModel(
         intercept_s=jnp.asarray(icpt, jnp.float32),
         per_template_s=jnp.asarray(slope, jnp.float32),
