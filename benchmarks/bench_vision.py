@@ -289,18 +289,10 @@ def bench_accuracy(size: str) -> list[dict]:
     spec = task.vision
     images, truth = render_scene_set(jax.random.key(2), task, num)
     bank = build_template_bank(task, 2 * math.pi / n)
-    ex = jax.jit(lambda b, x: match_exhaustive(b, x, batch_size=spec.batch_size).pose)(bank, images)
-    fast = jax.jit(
-        lambda b, x: (
-            match_pyramid(
-                b,
-                x,
-                num_candidates=spec.num_candidates,
-                fine_window_deg=spec.fine_window_deg,
-                batch_size=spec.batch_size,
-            ).pose
-        )
-    )(bank, images)
+    ex_fn, py_fn = _jax_matchers(
+        spec, _chunk(task, n, "exhaustive", num), _chunk(task, n, "pyramid", num)
+    )
+    ex, fast = ex_fn(bank, images), py_fn(bank, images)
     kw = dict(
         gross_angle_rad=math.radians(spec.gross_angle_deg),
         gross_position_m=spec.gross_position_mm * 1e-3,

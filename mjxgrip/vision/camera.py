@@ -29,7 +29,16 @@ __all__ = [
     "table_to_pixel",
     "check_camera_sees",
     "mm_per_px",
+    "apply",
 ]
+
+
+def apply(m: jax.Array, x: jax.Array) -> jax.Array:
+    """m @ x for a small matrix m (r, c) and vectors x (..., c), as exact float32 products and
+    sums: jnp.matmul would run in TF32 on recent GPUs by default, a 1e-3 relative error (a
+    fraction of a pixel here)."""
+    return jnp.sum(m * x[..., None, :], axis=-1)
+
 
 # Nominal camera-to-world rotation of a camera looking straight down: camera x = world x,
 # camera y (image down) = world -y, optical axis = world -z.
@@ -137,21 +146,29 @@ def camera_to_spec_keys(k, r, t, width: int, height: int) -> dict[str, float]:
 
 def camera_center(camera: Camera) -> jax.Array:
     """(3,) camera centre in the table frame, metres."""
-    return -camera.R.T @ camera.t
+    return -apply(camera.R.T, camera.t)
 
 
 def project(camera: Camera, points: jax.Array) -> jax.Array:
     """Pixel coordinates (..., 2) [u, v] of world points (..., 3) in metres."""
-    pc = points @ camera.R.T + camera.t
-    uvw = pc @ camera.K.T
+    pc = apply(camera.R, points) + camera.t
+    uvw = apply(camera.K, pc)
     return uvw[..., :2] / uvw[..., 2:3]
 
 
 def pixel_rays(camera: Camera, uv: jax.Array) -> jax.Array:
     """World directions (..., 3) (not normalized) of the rays through pixels uv (..., 2)."""
     ones = jnp.ones(uv.shape[:-1] + (1,), uv.dtype)
-    d_cam = jnp.concatenate([uv, ones], axis=-1) @ jnp.linalg.inv(camera.K).T
-    return d_cam @ camera.R  # R^T d for row vectors
+    k = camera.K  # pinhole inverse in closed form (no LU / matmul precision questions)
+    d_cam = jnp.concatenate(
+        [
+            (uv[..., :1] - k[0, 2] - k[0, 1] * (uv[..., 1:2] - k[1, 2]) / k[1, 1]) / k[0, 0],
+            (uv[..., 1:2] - k[1, 2]) / k[1, 1],
+            ones,
+        ],
+        axis=-1,
+    )
+    return apply(camera.R.T, d_cam)
 
 
 def pixel_to_table(camera: Camera, uv: jax.Array, height_m: float | jax.Array = 0.0) -> jax.Array:

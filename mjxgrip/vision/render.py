@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxgrip.config import ConfigError, PartSpec, TaskSpec, VisionSpec
-from mjxgrip.vision.camera import Camera, camera_center, camera_from_spec, project
+from mjxgrip.vision.camera import Camera, apply, camera_center, camera_from_spec, project
 
 __all__ = [
     "PartGeometry",
@@ -162,14 +162,14 @@ def _silhouette_lines(geom: PartGeometry, pose: jax.Array, viewpoint: jax.Array,
     pixels (inside: n . q < offset), and a validity mask (P, E)."""
     rot = _rz(pose[2])
     pos = jnp.stack([pose[0], pose[1], jnp.zeros_like(pose[0])])
-    verts = geom.vertices @ rot.T + pos  # (P, V, 3)
-    normals = geom.normals @ rot.T
-    offsets = geom.offsets + normals @ pos
-    front = jnp.einsum("pfi,i->pf", normals, viewpoint) - offsets > 0.0
+    verts = apply(rot, geom.vertices) + pos  # (P, V, 3)
+    normals = apply(rot, geom.normals)
+    offsets = geom.offsets + jnp.sum(normals * pos, axis=-1)
+    front = jnp.sum(normals * viewpoint, axis=-1) - offsets > 0.0
     f0 = jnp.take_along_axis(front, geom.edge_faces[..., 0], axis=1)
     f1 = jnp.take_along_axis(front, geom.edge_faces[..., 1], axis=1)
     uv = to_pixel(verts)  # (P, V, 2)
-    centre = to_pixel(geom.centroids @ rot.T + pos)  # (P, 2)
+    centre = to_pixel(apply(rot, geom.centroids) + pos)  # (P, 2)
     a = jnp.take_along_axis(uv, geom.edges[..., 0:1], axis=1)  # (P, E, 2)
     b = jnp.take_along_axis(uv, geom.edges[..., 1:2], axis=1)
     d = b - a
@@ -179,9 +179,9 @@ def _silhouette_lines(geom: PartGeometry, pose: jax.Array, viewpoint: jax.Array,
         jnp.stack([d[..., 1], -d[..., 0]], axis=-1)
         / jnp.where(length > 1e-6, length, 1.0)[..., None]
     )
-    side = jnp.einsum("pei,pei->pe", n, centre[:, None, :] - a)
+    side = jnp.sum(n * (centre[:, None, :] - a), axis=-1)
     n = jnp.where((side > 0)[..., None], -n, n)  # the interior is on the negative side
-    off = jnp.einsum("pei,pei->pe", n, a)
+    off = jnp.sum(n * a, axis=-1)
     return n, off, valid
 
 
