@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxgrip import geometry, grasp, optimize, scene as scene_lib
-from mjxgrip.config import TaskSpec, task_to_dict
+from mjxgrip.config import OptimizeSpec, TaskSpec, task_to_dict
 
 __all__ = [
     "VisionParams",
@@ -142,11 +142,33 @@ def _runtime_model(task: TaskSpec):
     return vision.RuntimeModel(jnp.float32(icpt), jnp.float32(slope), label=f"{label} (measured)")
 
 
+def _vision_key(task: TaskSpec) -> TaskSpec:
+    """The part of a task that the vision table and runtime model depend on (not the finger, not
+    the initial rotation step): tasks that differ elsewhere share them."""
+    return TaskSpec(
+        part=task.part,
+        vision=dataclasses.replace(task.vision, theta_step_deg=1.0),
+        align=dataclasses.replace(task.align, target_rate=0.5),
+        optimize=OptimizeSpec(max_theta_step_deg=task.optimize.max_theta_step_deg),
+    )
+
+
+@functools.lru_cache(maxsize=4)
+def _vision_state(vtask: TaskSpec) -> tuple[Any, Any]:
+    from mjxgrip import vision
+
+    table = vision.build_vision_table(
+        jax.random.key(vtask.vision.seed),
+        vtask,
+        num_scenes=vtask.align.num_vision_scenes,
+        max_step_deg=vtask.optimize.max_theta_step_deg,
+    )
+    return table, _runtime_model(vtask)
+
+
 @functools.lru_cache(maxsize=8)
 def task_context(task: TaskSpec) -> TaskContext:
     """Build (once per task) the scene, MJX model, perturbation grid, vision table, runtime model."""
-    from mjxgrip import vision
-
     grasp.check_grid_centred(task.perturb)
     engine = resolve_engine(task)
     sc = scene_lib.build_scene(task)
@@ -157,13 +179,7 @@ def task_context(task: TaskSpec) -> TaskContext:
         mx = mjx.put_model(sc.model, impl=task.engine.impl)
     grid, shape = grasp.grid_perturbations(task.perturb)
     centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
-    steps = (task.vision.theta_step_deg, task.optimize.max_theta_step_deg)
-    table = vision.build_vision_table(
-        jax.random.key(task.vision.seed),
-        task,
-        num_scenes=task.align.num_vision_scenes,
-        max_step_deg=max(steps),
-    )
+    table, runtime_model = _vision_state(_vision_key(task))
     p0 = geometry.FingerParams.from_spec(task.finger)
     blank = float(p0.length * p0.width * p0.depth)
     return TaskContext(
@@ -175,7 +191,7 @@ def task_context(task: TaskSpec) -> TaskContext:
         grid_shape=shape,
         centre=centre,
         table=table,
-        runtime_model=_runtime_model(task),
+        runtime_model=runtime_model,
         volume_limit_m3=2.0 * blank,
     )
 
@@ -207,6 +223,11 @@ def check_design(design: Design, task: TaskSpec) -> None:
             raise ValueError(f"design.{k} has shape {s}, expected {first} like the other fields")
     step = np.asarray(design.vision.theta_step_rad, np.float64)
     lo, hi = _step_bounds(task)
+    if task.vision.theta_step_deg > task.optimize.max_theta_step_deg:
+        raise ValueError(
+            f"vision.theta_step_deg = {task.vision.theta_step_deg} exceeds "
+            f"optimize.max_theta_step_deg = {task.optimize.max_theta_step_deg}"
+        )
     bad = ~np.isfinite(step) | (step < lo - 1e-9) | (step > hi + 1e-9)
     if bad.any():
         i = int(np.argmax(bad))
@@ -217,6 +238,12 @@ def check_design(design: Design, task: TaskSpec) -> None:
     geometry.check_finger_params(
         jax.tree_util.tree_map(np.asarray, design.finger), task.finger.cut
     )
+
+
+@functools.lru_cache(maxsize=8)
+def jitted_evaluate(task: TaskSpec):
+    """`jax.jit(evaluate_batch)` for a task, shared by callers (one compile per batch size)."""
+    return jax.jit(lambda key, design: evaluate_batch(key, design, task=task))
 
 
 def _step_bounds(task: TaskSpec) -> tuple[float, float]:

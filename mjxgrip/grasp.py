@@ -256,12 +256,30 @@ def simulate_c(
     )
 
 
+WARP_CONTACTS_PER_WORLD = 64  # naconmax per rollout for MJX-Warp (14 box-part pairs + table)
+WARP_NJMAX = 256  # constraint rows per rollout for MJX-Warp
+
+
+def make_template_data(mx: Any, impl: str, num_rollouts: int) -> Any:
+    """An unbatched mjx.Data to start every rollout from (None for the JAX implementation, where
+    each rollout makes its own). MJX-Warp sizes contact buffers over all worlds at once."""
+    if impl != "warp":
+        return None
+    from mujoco import mjx
+
+    return mjx.make_data(
+        mx, impl="warp", naconmax=WARP_CONTACTS_PER_WORLD * num_rollouts, njmax=WARP_NJMAX
+    )
+
+
 def simulate_mjx(
     mx: Any,
     in_axes: Any,
     scene: scene_lib.Scene,
     task: TaskSpec,
     perturbations: jax.Array,
+    *,
+    data: Any = None,
 ) -> Snapshots:
     """MJX engine: pure function; vmapped over designs (model axis) x perturbations.
 
@@ -271,6 +289,7 @@ def simulate_mjx(
       scene: the Scene (static indices).
       task: the task (static: schedule and phases).
       perturbations: (P, 3) shared by all designs, or (D, P, 3).
+      data: optional template mjx.Data (`make_template_data`; required for impl="warp").
 
     Returns:
       Snapshots with leading shape (D, P), float32. Jit at the caller.
@@ -282,7 +301,7 @@ def simulate_mjx(
     perts = jnp.asarray(perturbations, jnp.float32)
 
     def one(m, qpos0):
-        d = mjx.make_data(m).replace(qpos=qpos0)
+        d = (mjx.make_data(m) if data is None else data).replace(qpos=qpos0)
         snaps0 = jnp.zeros((3,) + qpos0.shape, qpos0.dtype)
 
         # One scan over the whole schedule (one compiled step); the phase-end states are kept in

@@ -232,8 +232,19 @@ def run(
     resume: bool = False,
     progress: bool = True,
     preset_given: bool = True,
+    optimize_always: bool = False,
 ) -> dict[str, Any]:
-    """Run the workflow; returns the report dict (also written to out_dir/report.json)."""
+    """Run the workflow; returns the report dict (also written to out_dir/report.json).
+
+    Args:
+      task: the task.
+      out_dir: the report folder.
+      resume: continue from out_dir/checkpoint.npz.
+      progress: progress bars.
+      preset_given: False when the user gave no config: then a CPU-only machine runs the CPU
+        budget (`configs/cpu.toml`) and says so.
+      optimize_always: optimize even if the initial design already compensates.
+    """
     t_start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -252,11 +263,13 @@ def run(
     x0 = design_to_unit(init, task)
     names = [n for n, _, _ in _space(task)]
     res = optimize.run_workflow(task, out, evaluate=objective, x0=x0, param_names=names,
-                                resume=resume, progress=progress)
+                                resume=resume, progress=progress,
+                                optimize_if_compensates=optimize_always)
     best = unit_to_design(jnp.asarray(res.best_unit)[None], task)
     eval_key = optimize.generation_keys(jax.random.key(task.optimize.seed), 0)[1]
-    final_m = jax.jit(lambda k, d: api.evaluate_batch(k, d, task=task))(eval_key, best)
-    init_m = jax.jit(lambda k, d: api.evaluate_batch(k, d, task=task))(eval_key, init)
+    evaluate = api.jitted_evaluate(task)
+    final_m = evaluate(eval_key, best)
+    init_m = evaluate(eval_key, init)
     target = task.align.target_rate
     init_d, final_d = _metrics_dict(init_m), _metrics_dict(final_m)
     init_design, final_design = _design_dict(init, task), _design_dict(best, task)
