@@ -38,6 +38,7 @@ from mjxgrip.vision import (
     build_template_bank,
     error_stats,
     match_exhaustive,
+    match_layout,
     match_pyramid,
     matcher_work,
     opencv_match,
@@ -138,7 +139,7 @@ def _fullimage_fn(bank, h: int, w: int):
     """Every template over the whole image: the straightforward batched FFT."""
     prep = prepare_templates(
         bank.templates,
-        None if bank.masks.shape[0] == 1 and bool(jnp.all(bank.masks > 0.5)) else bank.masks,
+        masks=None if bank.masks.shape[0] == 1 and bool(jnp.all(bank.masks > 0.5)) else bank.masks,
         fft_shape=(next_fast_len(h), next_fast_len(w)),
     )
 
@@ -198,7 +199,7 @@ def _bench_n(task, n: int, images, truth, cfg: dict) -> dict[str, dict]:
     spec = task.vision
     h, w = spec.image_height_px, spec.image_width_px
     step = 2 * math.pi / n
-    bank = build_template_bank(task, step)
+    bank = build_template_bank(task, theta_step_rad=step)
     b = images.shape[0]
     ex_chunk = _chunk(task, n, "exhaustive", b)
     py_chunk = _chunk(task, n, "pyramid", b)
@@ -262,7 +263,7 @@ def bench_match(size: str) -> list[dict]:
         common = {
             "num_templates": n,
             "image": [spec.image_width_px, spec.image_height_px],
-            "layout": dataclasses.asdict(build_template_bank(task, 2 * math.pi / n).layout),
+            "layout": dataclasses.asdict(match_layout(task)),
             "spec": dataclasses.asdict(spec),
         }
         cv_ex = results["opencv-exhaustive"]["per_image_s"]
@@ -288,7 +289,7 @@ def bench_accuracy(size: str) -> list[dict]:
     task = _task(cfg["hd"], 64)
     spec = task.vision
     images, truth = render_scene_set(jax.random.key(2), task, num)
-    bank = build_template_bank(task, 2 * math.pi / n)
+    bank = build_template_bank(task, theta_step_rad=2 * math.pi / n)
     ex_fn, py_fn = _jax_matchers(
         spec, _chunk(task, n, "exhaustive", num), _chunk(task, n, "pyramid", num)
     )

@@ -116,7 +116,7 @@ def _masks_array(masks: jax.Array | None, num: int, th: int, tw: int) -> jax.Arr
 
 
 def prepare_templates(
-    templates: jax.Array, masks: jax.Array | None = None, *, fft_shape: tuple[int, int]
+    templates: jax.Array, *, masks: jax.Array | None = None, fft_shape: tuple[int, int]
 ) -> NCCTemplates:
     """Zero-mean, mask and Fourier-transform the templates once (reused for every image).
 
@@ -168,7 +168,7 @@ def _normalize(num: jax.Array, var: jax.Array, norm: jax.Array, raw2: jax.Array)
     )
 
 
-def ncc_fft(prep: NCCTemplates, images: jax.Array, index: jax.Array | None = None) -> jax.Array:
+def ncc_fft(prep: NCCTemplates, images: jax.Array, *, index: jax.Array | None = None) -> jax.Array:
     """Scores of templates over images by FFT correlation.
 
     Args:
@@ -235,7 +235,7 @@ def _patches(images: jax.Array, th: int, tw: int) -> jax.Array:
 
 
 def ncc_direct(
-    images: jax.Array, templates: jax.Array, masks: jax.Array | None = None
+    images: jax.Array, templates: jax.Array, *, masks: jax.Array | None = None
 ) -> jax.Array:
     """The direct twin of `ncc_fft`: explicit windows and two-pass statistics.
 

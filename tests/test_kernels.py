@@ -55,9 +55,9 @@ def test_fft_and_direct_match_opencv(kind):
     images, templates, rng = _data()
     masks = _masks(kind, rng)
     m = None if masks is None else jnp.asarray(masks)
-    prep = prepare_templates(jnp.asarray(templates), m, fft_shape=(next_fast_len(H), 64))
+    prep = prepare_templates(jnp.asarray(templates), masks=m, fft_shape=(next_fast_len(H), 64))
     fft = np.asarray(ncc_fft(prep, jnp.asarray(images)))
-    direct = np.asarray(ncc_direct(jnp.asarray(images), jnp.asarray(templates), m))
+    direct = np.asarray(ncc_direct(jnp.asarray(images), jnp.asarray(templates), masks=m))
     ref = _opencv(images, templates, masks)
     assert fft.shape == ref.shape == (B, N, H - TH + 1, W - TW + 1)
     assert np.max(np.abs(fft - ref)) < 1e-4
@@ -75,10 +75,10 @@ def test_fft_and_direct_match_opencv(kind):
 def test_index_selects_templates_per_image():
     images, templates, rng = _data(1)
     masks = _masks("per_template", rng)
-    prep = prepare_templates(jnp.asarray(templates), jnp.asarray(masks), fft_shape=(H, W))
+    prep = prepare_templates(jnp.asarray(templates), masks=jnp.asarray(masks), fft_shape=(H, W))
     full = np.asarray(ncc_fft(prep, jnp.asarray(images)))
     idx = np.array([[3, 0, 3], [1, 2, 2]], np.int32)
-    sel = np.asarray(ncc_fft(prep, jnp.asarray(images), jnp.asarray(idx)))
+    sel = np.asarray(ncc_fft(prep, jnp.asarray(images), index=jnp.asarray(idx)))
     for b in range(B):
         for k in range(idx.shape[1]):
             np.testing.assert_array_equal(sel[b, k], full[b, idx[b, k]])
@@ -89,7 +89,7 @@ def test_centring_keeps_float32_accuracy_under_large_offsets():
     centring; the score is offset- and gain-invariant, so it must not move."""
     images, templates, rng = _data(2)
     masks = _masks("shared", rng)
-    prep = prepare_templates(jnp.asarray(templates), jnp.asarray(masks), fft_shape=(H, W))
+    prep = prepare_templates(jnp.asarray(templates), masks=jnp.asarray(masks), fft_shape=(H, W))
     base = np.asarray(ncc_fft(prep, jnp.asarray(images)))
     shifted = np.asarray(ncc_fft(prep, jnp.asarray(200.0 + 3.0 * images)))
     assert np.max(np.abs(shifted - base)) < 1e-4
@@ -98,7 +98,7 @@ def test_centring_keeps_float32_accuracy_under_large_offsets():
 def test_zero_variance_window_scores_zero_like_opencv():
     images, templates, _ = _data(3)
     images[1, :30, :40] = 0.25  # a flat region larger than the template
-    prep = prepare_templates(jnp.asarray(templates), None, fft_shape=(H, W))
+    prep = prepare_templates(jnp.asarray(templates), fft_shape=(H, W))
     s = np.asarray(ncc_fft(prep, jnp.asarray(images)))
     ref = _opencv(images, templates, None)
     flat = s[1, :, : 30 - TH + 1, : 40 - TW + 1]
@@ -125,7 +125,7 @@ def test_next_fast_len_and_flops():
 
 def test_bad_inputs_raise_clear_errors():
     images, templates, _ = _data()
-    prep = prepare_templates(jnp.asarray(templates), None, fft_shape=(H, W))
+    prep = prepare_templates(jnp.asarray(templates), fft_shape=(H, W))
     with pytest.raises(TypeError, match="float32"):
         ncc_fft(prep, jnp.asarray(images, jnp.float16))
     with pytest.raises(ValueError, match="3 dimensions"):
@@ -137,8 +137,8 @@ def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match="smaller than the templates"):
         ncc_fft(prep, jnp.zeros((1, TH - 1, W), jnp.float32))
     with pytest.raises(ValueError, match="fft_shape"):
-        prepare_templates(jnp.asarray(templates), None, fft_shape=(TH - 1, W))
+        prepare_templates(jnp.asarray(templates), fft_shape=(TH - 1, W))
     with pytest.raises(ValueError, match="masks must have shape"):
-        prepare_templates(jnp.asarray(templates), jnp.ones((3, TH, TW)), fft_shape=(H, W))
+        prepare_templates(jnp.asarray(templates), masks=jnp.ones((3, TH, TW)), fft_shape=(H, W))
     with pytest.raises(TypeError, match="float32"):
         pyr_down(jnp.zeros((8, 8), jnp.int32))

@@ -94,7 +94,7 @@ def scenes():
 
 @pytest.fixture(scope="module")
 def banks():
-    return {s: build_template_bank(TASK, math.radians(s)) for s in STEPS_DEG}
+    return {s: build_template_bank(TASK, theta_step_rad=math.radians(s)) for s in STEPS_DEG}
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +126,7 @@ def test_camera_projection_and_back_projection():
     np.testing.assert_allclose(uv, [79.5 + 500 * 0.01 / 0.3, 59.5 - 500 * 0.004 / 0.3], atol=1e-3)
     xy = jax.random.uniform(jax.random.key(0), (50, 2), minval=-0.02, maxval=0.02)
     for h in (0.0, 0.008):
-        back = pixel_to_table(cam, table_to_pixel(cam, xy, h), h)
+        back = pixel_to_table(cam, table_to_pixel(cam, xy, height_m=h), height_m=h)
         assert float(jnp.max(jnp.abs(back - xy))) < 1e-7
     assert abs(PX_MM - 0.6) < 1e-6
 
@@ -245,7 +245,7 @@ def test_scores_match_opencv_and_direct_twin_on_rendered_scenes(scenes, banks):
     bank = banks[5.0]
     crop = crop_search(bank.layout, images[:2])
     fft = np.asarray(jax.jit(ncc_fft)(bank.prep, crop))
-    direct = np.asarray(jax.jit(ncc_direct)(crop, bank.templates, bank.masks[0]))
+    direct = np.asarray(jax.jit(ncc_direct)(crop, bank.templates, masks=bank.masks[0]))
     c = np.asarray(crop)
     t = np.asarray(bank.templates)
     m = np.asarray(bank.masks[0])
@@ -280,7 +280,7 @@ def test_known_pose_is_located(banks, exhaustive):
 @pytest.mark.parametrize("mask", ["band", "full"])
 def test_other_mask_kinds_locate_the_part(mask):
     task = TaskSpec(vision=dataclasses.replace(CLEAN.vision, mask=mask))
-    bank = build_template_bank(task, math.radians(5.0))
+    bank = build_template_bank(task, theta_step_rad=math.radians(5.0))
     if mask == "band":
         assert bank.masks.shape[0] == bank.num_templates  # one mask per template
         inside = np.asarray(bank.coverage) > 0.5
@@ -379,7 +379,7 @@ def test_optax_refinement_lowers_error(scenes, banks, detections):
 )
 def test_bad_images_raise_clear_errors(banks, make, err):
     with pytest.raises(err, match="float32|shape|WxH|empty|NaN|lie in"):
-        locate_poses(TASK, make(), banks[5.0])
+        locate_poses(TASK, make(), bank=banks[5.0])
 
 
 def test_match_rejects_wrong_dtype_under_jit(banks):

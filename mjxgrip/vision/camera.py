@@ -171,7 +171,9 @@ def pixel_rays(camera: Camera, uv: jax.Array) -> jax.Array:
     return apply(camera.R.T, d_cam)
 
 
-def pixel_to_table(camera: Camera, uv: jax.Array, height_m: float | jax.Array = 0.0) -> jax.Array:
+def pixel_to_table(
+    camera: Camera, uv: jax.Array, *, height_m: float | jax.Array = 0.0
+) -> jax.Array:
     """Table-plane coordinates (..., 2) [x, y] in metres where the rays through pixels uv (..., 2)
     meet the horizontal plane z = height_m."""
     c = camera_center(camera)
@@ -180,7 +182,9 @@ def pixel_to_table(camera: Camera, uv: jax.Array, height_m: float | jax.Array = 
     return c[:2] + s[..., None] * d[..., :2]
 
 
-def table_to_pixel(camera: Camera, xy: jax.Array, height_m: float | jax.Array = 0.0) -> jax.Array:
+def table_to_pixel(
+    camera: Camera, xy: jax.Array, *, height_m: float | jax.Array = 0.0
+) -> jax.Array:
     """Pixels (..., 2) of table points xy (..., 2) in metres lifted to z = height_m."""
     z = jnp.broadcast_to(jnp.asarray(height_m, xy.dtype), xy.shape[:-1])
     return project(camera, jnp.concatenate([xy, z[..., None]], axis=-1))
@@ -197,7 +201,7 @@ def mm_per_px(spec: VisionSpec) -> float:
     return float(np.linalg.norm(p2 - p1) * 1e3)
 
 
-def check_camera_sees(spec: VisionSpec, radius_m: float = 0.0, height_m: float = 0.0) -> None:
+def check_camera_sees(spec: VisionSpec, *, radius_m: float = 0.0, height_m: float = 0.0) -> None:
     """Raise `ConfigError` unless the camera sees the semi-known part region.
 
     The region is the rectangle +-pose_x_mm, +-pose_y_mm around the table origin, grown by

@@ -366,8 +366,8 @@ def runtime_model_from_dict(d: dict) -> RuntimeModel:
 def error_model(
     key: jax.Array,
     task: TaskSpec,
-    steps_deg=None,
     *,
+    steps_deg=None,
     num_scenes: int | None = None,
     method: str = "task",
     images=None,
@@ -424,7 +424,7 @@ def error_model(
         it = tqdm(steps, desc="error model", unit="step")
     for step_deg in it:
         step = math.radians(step_deg)
-        bank = build_template_bank(task, step)
+        bank = build_template_bank(task, theta_step_rad=step)
         det = matcher(bank, images)
         err = pose_errors(det.pose, poses)
         err_t = pose_errors(det.pose_template, poses)

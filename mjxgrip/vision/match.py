@@ -156,7 +156,7 @@ def _positions_to_table(bank: TemplateBank, pos: jax.Array) -> jax.Array:
     """Table (x, y) in metres (..., 2) of full-resolution crop top-left positions (..., 2)."""
     lay = bank.layout
     uv = pos + jnp.asarray(lay.crop_origin, jnp.float32) + jnp.asarray(lay.ref_offset, jnp.float32)
-    return pixel_to_table(bank.camera, uv, lay.ref_height_m)
+    return pixel_to_table(bank.camera, uv, height_m=lay.ref_height_m)
 
 
 def angle_peaks(
@@ -171,7 +171,7 @@ def angle_peaks(
     """
     crop = crop_search(bank.layout, images)
     with jax.named_scope("match_fine"):
-        scores = ncc_fft(bank.prep, crop, index)
+        scores = ncc_fft(bank.prep, crop, index=index)
     peak, pos = score_peaks(scores)
     return peak, _positions_to_table(bank, pos)
 
@@ -321,7 +321,7 @@ def match_pyramid(
             profile = jnp.max(cscores, axis=(2, 3))  # (B, N)
         idx = jax.vmap(lambda p: _candidate_indices(p, k, w, bank.periodic))(profile)  # (B,K,J)
         b, _, j = idx.shape
-        crop_peak, xy = angle_peaks(bank, x, idx.reshape(b, k * j))
+        crop_peak, xy = angle_peaks(bank, x, index=idx.reshape(b, k * j))
         crop_peak = crop_peak.reshape(b, k, j)
         xy = xy.reshape(b, k, j, 2)
 
@@ -493,7 +493,7 @@ def _validate_host_images(images, height: int, width: int) -> np.ndarray:
 _LOCATORS: dict = {}
 
 
-def locate_poses(task: TaskSpec, images, bank: TemplateBank | None = None) -> Detection:
+def locate_poses(task: TaskSpec, images, *, bank: TemplateBank | None = None) -> Detection:
     """Locate the part in user images with the task's matcher (host-level: validates the images,
     builds the bank for `vision.theta_step_deg` if none is given, compiles once per task).
 

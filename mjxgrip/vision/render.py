@@ -262,7 +262,7 @@ def scene_layout(task: TaskSpec) -> SceneLayout:
     g = _part_geometry_np(task.part)
     from mjxgrip.vision.camera import _matrices_from_spec, check_camera_sees
 
-    check_camera_sees(spec, g["radius_m"], g["height_m"])
+    check_camera_sees(spec, radius_m=g["radius_m"], height_m=g["height_m"])
     light = _light_position(spec)
     if light[2] <= g["height_m"] + 1e-3:
         raise ConfigError(
@@ -373,7 +373,7 @@ def _blur(img: jax.Array, sigma: float, radius: int) -> jax.Array:
 # Scenes
 
 
-def sample_poses(key: jax.Array, spec: VisionSpec, num_scenes: int, start_index=0) -> jax.Array:
+def sample_poses(key: jax.Array, spec: VisionSpec, num_scenes: int, *, start_index=0) -> jax.Array:
     """Random poses (num_scenes, 3) [x_m, y_m, theta_rad] in the semi-known range; scene i uses
     ``fold_in(key, start_index + i)`` so it is the same at any batch size."""
     idx = start_index + jnp.arange(num_scenes)
@@ -453,7 +453,7 @@ def render_scenes(
     light = jnp.asarray(_light_position(spec), jnp.float32)
     k_pose, k_scene = jax.random.split(key)
     if poses is None:
-        poses = sample_poses(k_pose, spec, num_scenes, start_index)
+        poses = sample_poses(k_pose, spec, num_scenes, start_index=start_index)
     else:
         poses = jnp.asarray(poses, jnp.float32)
         if poses.shape != (num_scenes, 3):

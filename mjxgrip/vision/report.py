@@ -141,7 +141,7 @@ def measure_runtime(
 
         it = tqdm(it, desc="runtime", unit="step")
     for step_deg in it:
-        bank = build_template_bank(task, math.radians(step_deg))
+        bank = build_template_bank(task, theta_step_rad=math.radians(step_deg))
         out["steps_deg"].append(float(step_deg))
         out["num_templates"].append(int(bank.num_templates))
         if "jax" in backends:
@@ -191,7 +191,9 @@ def _outline_polygons(task: TaskSpec, pose) -> list[np.ndarray]:
     return polys
 
 
-def draw_detections(task: TaskSpec, image: np.ndarray, poses: dict, scale: int = 2) -> np.ndarray:
+def draw_detections(
+    task: TaskSpec, image: np.ndarray, poses: dict, *, scale: int = 2
+) -> np.ndarray:
     """A BGR uint8 overlay of the part outline at each named pose ({"truth": pose, ...}).
 
     Colours: truth green, detection red, anything else blue.
@@ -298,9 +300,14 @@ def vision_report(task: TaskSpec, out_dir: Path, *, progress: bool = True) -> di
     check = None
     if spec.pyramid_levels > 0:
         ex = error_model(
-            key, task, [spec.theta_step_deg], images=images, poses=poses, method="exhaustive"
+            key,
+            task,
+            steps_deg=[spec.theta_step_deg],
+            images=images,
+            poses=poses,
+            method="exhaustive",
         )
-        fast = error_model(key, task, [spec.theta_step_deg], images=images, poses=poses)
+        fast = error_model(key, task, steps_deg=[spec.theta_step_deg], images=images, poses=poses)
         check = {
             "step_deg": spec.theta_step_deg,
             "exhaustive": ex["stats"][0],
@@ -406,7 +413,7 @@ def locate_report(image_path: str, task: TaskSpec, out_dir: Path) -> dict:
     img = raw.astype(np.float32) / scale
     img = _validate_host_images(img, task.vision.image_height_px, task.vision.image_width_px)
     bank = build_template_bank(task)
-    det = locate_poses(task, img, bank)
+    det = locate_poses(task, img, bank=bank)
     pose = np.asarray(det.pose[0], float)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

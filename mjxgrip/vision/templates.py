@@ -284,7 +284,7 @@ def _bank_arrays(task: TaskSpec, angles: jax.Array, layout: MatchLayout) -> dict
     """All array members of a bank, in one compiled function (one compile per template count)."""
     templates, coverage = _render_templates(task, angles, layout)
     masks = _masks(task, coverage, layout)
-    prep = prepare_templates(templates, masks, fft_shape=layout.fft)
+    prep = prepare_templates(templates, masks=masks, fft_shape=layout.fft)
     ts = layout.template_size
     masks_arr = jnp.ones((1, ts, ts), jnp.float32) if masks is None else masks
     coarse_t = coarse_m = coarse_prep = None
@@ -292,7 +292,7 @@ def _bank_arrays(task: TaskSpec, angles: jax.Array, layout: MatchLayout) -> dict
         coarse_t = pyr_down_levels(templates, layout.levels)
         coarse_m = (pyr_down_levels(masks_arr, layout.levels) > 0.5).astype(jnp.float32)
         coarse_prep = prepare_templates(
-            coarse_t, None if masks is None else coarse_m, fft_shape=layout.coarse_fft
+            coarse_t, masks=None if masks is None else coarse_m, fft_shape=layout.coarse_fft
         )
     return dict(
         angles=angles,
@@ -307,7 +307,7 @@ def _bank_arrays(task: TaskSpec, angles: jax.Array, layout: MatchLayout) -> dict
 
 
 def build_template_bank(
-    task: TaskSpec, theta_step_rad: float | None = None, *, angles=None
+    task: TaskSpec, *, theta_step_rad: float | None = None, angles=None
 ) -> TemplateBank:
     """Render the template bank of a task for a rotation step (host-level, not traceable).
 
