@@ -259,7 +259,9 @@ def _rollouts(ctx: TaskContext, finger: geometry.FingerParams, perts: jax.Array)
     task, sc = ctx.task, ctx.scene
     if ctx.engine == "mjx":
         bm, axes = scene_lib.apply_designs_mjx(ctx.mjx_model, sc, finger)
-        return grasp.simulate_mjx(bm, axes, sc, task, perts)
+        data = grasp.make_template_data(ctx.mjx_model, task.engine.impl,
+                                        perts.shape[0] * perts.shape[1])
+        return grasp.simulate_mjx(bm, axes, sc, task, perts, data=data)
 
     d, p = perts.shape[0], perts.shape[1]
     nq, nv = sc.model.nq, sc.model.nv

@@ -1,0 +1,89 @@
+"""Config loading, overrides and the command line's error handling."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mjxgrip import cli, config
+
+
+def test_builtin_default_task_and_presets():
+    t = config.load_task()
+    assert t == config.load_task("default")
+    assert t.vision.theta_step_deg == 10.0  # configs/default.toml on top of the code defaults
+    for name in ("smoke", "quick", "cpu", "cluster"):
+        assert isinstance(config.load_task(name), config.TaskSpec)
+    hash(t)  # specs are hashable: valid static arguments
+
+
+def test_file_and_dotted_overrides(tmp_path):
+    f = tmp_path / "task.toml"
+    f.write_text('[finger]\ncut = "flat"\nforce_n = 15\n[perturb]\ntheta_deg = [-6, 6, 5]\n')
+    t = config.load_task(f, ["finger.force_n=12.5", "sim.cone=\"pyramidal\""])
+    assert t.finger.cut == "flat" and t.finger.force_n == 12.5
+    assert t.perturb.theta_deg == (-6.0, 6.0, 5)
+    assert t.sim.cone == "pyramidal"
+    d = config.task_to_dict(t)
+    assert json.loads(json.dumps(d))["finger"]["force_n"] == 12.5
+
+
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ("[finger]\nbogus = 1\n", "unknown key finger.bogus"),
+        ("[nosuch]\na = 1\n", r"unknown section \[nosuch\]"),
+        ("[finger]\nforce_n = 'strong'\n", "finger.force_n"),
+        ("[sim]\ntimestep_s = 0.5\n", r"sim.timestep_s = 0.5 is out of range: allowed \[0.0001, 0.01\]"),
+        ("[finger]\ncut = 'round'\n", "finger.cut"),
+        ("[perturb]\ny_mm = [3, -3, 5]\n", "perturb.y_mm"),
+        ("[align]\ntarget_rate = 1.5\n", "align.target_rate"),
+        ("[sim]\nimpratio = nan\n", "sim.impratio"),
+        ("[finger\n", "invalid TOML"),
+    ],
+)
+def test_bad_config_names_the_field(tmp_path, text, match):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(config.ConfigError, match=match):
+        config.load_task(f)
+
+
+def test_bad_overrides_and_missing_file(tmp_path):
+    with pytest.raises(config.ConfigError, match="not found"):
+        config.load_task(tmp_path / "missing.toml")
+    with pytest.raises(config.ConfigError, match="section.key=value"):
+        config.load_task(None, ["finger_force"])
+    with pytest.raises(config.ConfigError, match="unknown key finger.forse_n"):
+        config.load_task(None, ["finger.forse_n=3"])
+    with pytest.raises(config.ConfigError, match="part.path"):
+        config.load_task(None, ["part.kind=\"mesh\""])
+
+
+def test_missing_part_file_is_a_clear_error(tmp_path, capsys):
+    rc = cli.main(["align", "--set", "part.kind=\"mesh\"", "--set",
+                   f"part.path=\"{tmp_path / 'nope.stl'}\"", "--out", str(tmp_path / "o")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "part.path" in err and "nope.stl" in err
+
+
+def test_cli_rejects_unknown_key(tmp_path, capsys):
+    rc = cli.main(["align", "--set", "finger.nope=1", "--out", str(tmp_path)])
+    assert rc == 2
+    assert "unknown key finger.nope" in capsys.readouterr().err
+
+
+def test_cli_align_smoke_writes_outputs(tmp_path):
+    out = tmp_path / "align"
+    rc = cli.main(["align", "smoke", "--quiet", "--out", str(out)])
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["num_grasps"] == 27 and m["engine"] == "c"
+    assert m["config"]["perturb"]["x_mm"] == [-2.0, 2.0, 3]
+    # the V-groove aligns the nominal grasp and some of the grid
+    assert 0 < m["alignment_rate"] <= 1 and m["status_counts"]["success"] > 0
+    for f in ("outcome_map.png", "outcomes.csv", "finger.stl"):
+        assert (out / f).stat().st_size > 0
+    assert len((out / "outcomes.csv").read_text().splitlines()) == 28
