@@ -262,6 +262,16 @@ def _fig3(path: Path, rows: list[dict], runtime: dict) -> None:
     ax2.plot(
         steps, [s / math.sqrt(12) for s in steps], "-", color="0.6", lw=0.8, label="step / sqrt(12)"
     )
+    for r in rows:  # gross failures are excluded from the stds: show their rate beside them
+        if r["gross_rate"] > 0:
+            ax2.annotate(
+                f"{100 * r['gross_rate']:.1f}% gross",
+                (r["step_deg"], r["std_theta_deg"]),
+                textcoords="offset points",
+                xytext=(4, -10),
+                fontsize=6,
+                color="tab:red",
+            )
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
     ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper center")
