@@ -13,6 +13,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import jax
+
 from benchmarks.common import record
 from mjxgrip import api, config, workflow
 
@@ -21,6 +23,24 @@ SIZES = {
     "small": {"preset": "quick", "generations": 2},
     "full": {"preset": None, "generations": 3},
 }
+
+
+def bench_context(size: str) -> list[dict]:
+    """Task preparation stages of the default task: scene, vision table, runtime model."""
+    from mjxgrip import scene, vision
+
+    task = config.load_task(SIZES[size]["preset"])
+    t0 = time.perf_counter()
+    scene.build_scene(task)
+    t1 = time.perf_counter()
+    imgs, _ = vision.render_scene_set(jax.random.key(0), task, task.align.num_vision_scenes)
+    jax.block_until_ready(imgs)
+    t2 = time.perf_counter()
+    table, model = api._vision_state(api._vision_key(task))
+    t3 = time.perf_counter()
+    return [record("task_context", scene_s=t1 - t0, render_s=t2 - t1, table_and_runtime_s=t3 - t2,
+                   num_scenes=int(table.scores.shape[0]), num_fine_angles=int(table.scores.shape[1]),
+                   runtime_model=vision.runtime_model_to_dict(model))]
 
 
 def bench_workflow(size: str) -> list[dict]:
@@ -63,4 +83,4 @@ def bench_workflow(size: str) -> list[dict]:
     ]
 
 
-BENCHMARKS = {"workflow_default": bench_workflow}
+BENCHMARKS = {"workflow_default": bench_workflow, "task_context": bench_context}

@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import logging
 import math
 import time
 from pathlib import Path
@@ -35,6 +36,8 @@ import numpy as np
 
 from mjxgrip import geometry, grasp, optimize, scene as scene_lib
 from mjxgrip.config import OptimizeSpec, TaskSpec, task_to_dict
+
+log = logging.getLogger("mjxgrip")
 
 __all__ = [
     "VisionParams",
@@ -157,13 +160,20 @@ def _vision_key(task: TaskSpec) -> TaskSpec:
 def _vision_state(vtask: TaskSpec) -> tuple[Any, Any]:
     from mjxgrip import vision
 
+    t0 = time.perf_counter()
     table = vision.build_vision_table(
         jax.random.key(vtask.vision.seed),
         vtask,
         num_scenes=vtask.align.num_vision_scenes,
         max_step_deg=vtask.optimize.max_theta_step_deg,
     )
-    return table, _runtime_model(vtask)
+    jax.block_until_ready(table.scores)
+    t1 = time.perf_counter()
+    model = _runtime_model(vtask)
+    t2 = time.perf_counter()
+    log.info("vision table (%d scenes x %d angles) %.1f s, runtime model %.1f s",
+             table.scores.shape[0], table.scores.shape[1], t1 - t0, t2 - t1)
+    return table, model
 
 
 @functools.lru_cache(maxsize=8)
