@@ -13,8 +13,15 @@ with i = arange(batch)) must receive the global indices as a batched input inste
 inside a shard `arange` counts the local rows. Why `shard_map` rather than letting the compiler
 partition a jitted vmap: MJX's constraint solver is a `while_loop` whose stop test under vmap is
 "any design not converged"; partitioned by GSPMD, that test becomes a cross-device all-reduce
-per solver iteration, while under `shard_map` each device runs its own loop. The results are
-the same numbers: rows never interact.
+per solver iteration, while under `shard_map` each device runs its own loop.
+
+Same numbers. Rows never interact, so a row's result does not depend on the device, the
+position or its neighbours (tested bit for bit, MJX rollouts included). Against the unsharded
+function: bit-identical for the geometry and pure-JAX functions tested, but XLA compiles every
+program (batch size, mesh, fusion with the caller's code) with its own rounding, so float32
+results may differ in the last bit; the grasp contact dynamics amplify that (measured on CPU:
+mm of final part position between 2 and 4 designs on ONE device), so compare MJX runs only at
+one per-device batch and mesh.
 
 Padding. A batch of D rows on n devices is padded to ceil(D / n) * n rows by repeating the LAST
 row (a valid design, so the padded rows run the same finite physics instead of, say, a
@@ -581,6 +588,7 @@ def sharded_simulate_mjx(
     perturbations: jax.Array,
     *,
     mesh: Mesh,
+    data: Any = None,
 ) -> Any:
     """`grasp.simulate_mjx` with the designs sharded over `mesh` (same arguments, same result).
 
@@ -590,6 +598,8 @@ def sharded_simulate_mjx(
       scene, task: as for `simulate_mjx` (static).
       perturbations: (P, 3) shared by all designs (replicated), or (D, P, 3) (sharded).
       mesh: the device mesh (`device_mesh`).
+      data: optional template mjx.Data (`grasp.make_template_data`, needed for impl="warp"),
+        replicated; size its buffers for ONE device's rollouts, ceil(D / n) * P.
 
     Returns:
       Snapshots with leading shape (D, P), sharded over the designs. Jit at the caller.
@@ -599,10 +609,10 @@ def sharded_simulate_mjx(
     perts = jnp.asarray(perturbations, jnp.float32)
     pert_axis = 0 if perts.ndim == 3 else None
 
-    def run(m, p):
-        return grasp.simulate_mjx(m, in_axes, scene, task, p)
+    def run(m, p, d):
+        return grasp.simulate_mjx(m, in_axes, scene, task, p, data=d)
 
-    return shard_batch(run, mesh, in_axes=(in_axes, pert_axis))(mx, perts)
+    return shard_batch(run, mesh, in_axes=(in_axes, pert_axis, None))(mx, perts, data)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -630,6 +640,13 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
         if _is_key(x):
             impl = jax.random.key_impl(x)
             return jax.random.wrap_key_data(put(jax.random.key_data(x)), impl=impl)
+        if isinstance(x, jax.Array) and not x.addressable_shards:
+            raise ValueError(
+                f"replicate: an array of shape {x.shape} lives only on devices of other "
+                f"processes ({sorted(d.id for d in x.sharding.device_set)}); note that "
+                "mjx.put_model defaults to jax.devices()[0], which is process 0's: pass "
+                "device=jax.local_devices()[0]"
+            )
         host = np.asarray(x.addressable_data(0) if isinstance(x, jax.Array) else x)
         return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
 

@@ -253,6 +253,50 @@ def child_distributed(port: int, pid: int, folder: str) -> dict:
     return out
 
 
+def child_mjx_placement() -> dict:
+    """MJX rollouts sharded over 2 devices: 3 designs (padded to 4), then the same designs in
+    another order, so each design runs on the other device at another position."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    from mjxgrip import config, geometry, grasp, parallel, scene
+
+    sim = config.SimSpec(approach_s=0.004, close_s=0.2, lift_s=0.08, hold_s=0.02, lift_mm=6.0)
+    task = config.TaskSpec(sim=sim)
+    sc = scene.build_scene(task)
+    mx = mjx.put_model(sc.model)
+    mesh = parallel.device_mesh("auto")
+    cuts = [4.5, 4.0, 0.0]
+    finger = lambda c: geometry.FingerParams.from_spec(  # noqa: E731
+        dataclasses.replace(task.finger, cutdepth_mm=c)
+    )
+    stack = lambda cs: jax.tree.map(lambda *x: jnp.stack(x), *[finger(c) for c in cs])  # noqa: E731
+    perts = jnp.array([[0, 0, 0], [0, 2e-3, 0]], jnp.float32)
+
+    def local(m, p, q):
+        bm, axes = scene.apply_designs_mjx(m, sc, p)
+        return grasp.simulate_mjx(bm, axes, sc, task, q)
+
+    fn = jax.jit(parallel.shard_batch(local, mesh, in_axes=(None, 0, None)))
+    m, q = parallel.replicate((mx, perts), mesh)
+    first = parallel.to_host(fn(m, parallel.replicate(stack(cuts), mesh), q))
+    order = [2, 0, 1]
+    second = parallel.to_host(fn(m, parallel.replicate(stack([cuts[i] for i in order]), mesh), q))
+    back = jax.tree.map(lambda x: x[np.argsort(order)], second)
+    held = grasp.classify(sc, task, grasp.Snapshots(*first), stack(cuts).stroke).status
+    return {
+        "mesh": int(mesh.devices.size),
+        "shape": list(first.qpos_hold.shape),
+        "equal": _same(first, back),
+        "finite": bool(np.all(np.isfinite(first.qpos_hold))),
+        "status": np.asarray(held).tolist(),
+        "lateral_m": np.asarray(first.qpos_hold)[:, 1, sc.part_qpos_adr + 1].tolist(),
+    }
+
+
 # ---------------------------------------------------------------------------------------------
 # Helpers of the parent (pytest) process
 
@@ -535,12 +579,40 @@ def test_two_process_distributed_run(distributed):
 # MJX rollouts (slow: two MJX compiles on CPU)
 
 
+@pytest.mark.slow
+def test_mjx_rollouts_do_not_depend_on_device_or_position():
+    """Real `simulate_mjx` sharded over 2 CPU devices: each design's rollout is bit-identical
+    wherever it runs (another device, another row, beside another design or the padding).
+
+    Not compared: against an unsharded run. MJX on CPU rounds differently for every compiled
+    program (batch size, mesh, a jit constant vs argument model), and the contact dynamics of
+    the short CI schedule grow that to millimetres of final part position; one device with 2
+    and 4 designs differs as much (measured: 2.3 mm), so no tolerance would test the sharding.
+    """
+    proc = subprocess.run(
+        [sys.executable, __file__, "mjx"],
+        env=_child_env(2),
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    r = _result(proc.stdout, proc.stderr)
+    assert r["mesh"] == 2 and r["shape"] == [3, 2, 10] and r["finite"]
+    assert r["equal"]
+    # and the rollouts are physics, not zeros: held grasps, grooves centre a 2 mm offset
+    assert all(s in (0, 1) for row in r["status"] for s in row)
+    assert abs(r["lateral_m"][0]) < 0.5e-3 and abs(r["lateral_m"][2]) > 1.5e-3
+
+
 if __name__ == "__main__":
     mode = sys.argv[1]
     if mode == "four":
         result = child_four_devices()
     elif mode == "dist":
         result = child_distributed(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])
+    elif mode == "mjx":
+        result = child_mjx_placement()
     else:
         raise SystemExit(f"unknown mode {mode!r}")
     print("RESULT " + json.dumps(result), flush=True)
