@@ -103,14 +103,15 @@ class FingerSpec:
     # sits press_depth_mm deep at the seat; the imprint is grown by clearance_mm and swept over
     # +-sweep_theta_deg (num_sweep_theta samples) withdrawn up to sweep_z_mm along the closing
     # axis (num_sweep_z levels) for a lead-in; bounded by max_pieces convex pieces of at most
-    # max_piece_vertices vertices. The default lead-in (+-10 deg over 3 mm) keeps the funnel's
-    # walls steeper than the friction angle of friction_finger = 0.8 (see docs/IMPRINT.md).
+    # max_piece_vertices vertices. Defaults: the best of 18 settings on a 189-grasp grid of the
+    # default lever (press 3.5 mm, 0.1 mm clearance, +-10 deg over a 2 mm lead-in; see
+    # docs/IMPRINT.md): deeper presses and the lead-in widen the capture range.
     kind: str = "param"  # "param" (the parametrized cut-out) or "imprint"
-    press_depth_mm: float = 3.0
+    press_depth_mm: float = 3.5
     clearance_mm: float = 0.1
     sweep_theta_deg: float = 10.0
     num_sweep_theta: int = 5
-    sweep_z_mm: float = 3.0
+    sweep_z_mm: float = 2.0
     num_sweep_z: int = 3
     max_pieces: int = 24
     max_piece_vertices: int = 32

@@ -377,8 +377,9 @@ def _field_index(scene: Scene, field: str) -> np.ndarray:
     geom_fields = {}
     if not scene.mesh_fingers:  # mesh pieces keep the sizes and poses they were compiled with
         geoms = np.array(scene.finger_geom_ids[0] + scene.finger_geom_ids[1])
-        geom_fields = {f: geoms for f in ("geom_size", "geom_pos", "geom_quat", "geom_rbound",
-                                          "geom_aabb")}
+        geom_fields = {
+            f: geoms for f in ("geom_size", "geom_pos", "geom_quat", "geom_rbound", "geom_aabb")
+        }
     if field not in geom_fields and field.startswith("geom_"):
         raise ValueError(f"{field} is not a design field of a scene with mesh fingers")
     return {
@@ -581,10 +582,23 @@ def _mm_units(value: Any, key: str = "") -> Any:
 
 
 _REPORT_KEYS = (
-    "jaw_distance_m", "num_poses", "volume_m3", "removed_volume_m3", "nominal_removed_volume_m3",
-    "walls_m", "num_pieces", "piece_vertex_counts", "num_dropped_pieces", "dropped_volume_m3",
-    "pieces_volume_m3", "volume_deviation", "excess_volume_m3", "missing_volume_m3",
-    "pocket_fill_fraction", "surface_deviation_m", "decomposition_s",
+    "jaw_distance_m",
+    "num_poses",
+    "volume_m3",
+    "removed_volume_m3",
+    "nominal_removed_volume_m3",
+    "walls_m",
+    "num_pieces",
+    "piece_vertex_counts",
+    "num_dropped_pieces",
+    "dropped_volume_m3",
+    "pieces_volume_m3",
+    "volume_deviation",
+    "excess_volume_m3",
+    "missing_volume_m3",
+    "pocket_fill_fraction",
+    "surface_deviation_m",
+    "decomposition_s",
 )
 
 
