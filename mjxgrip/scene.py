@@ -30,6 +30,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -268,6 +269,10 @@ def build_scene(
 
     Returns:
       The Scene; with meshes `scene.mesh_fingers` is True and `finger_geom_ids` are the pieces.
+
+    Raises:
+      ConfigError: `task.finger.kind = "imprint"` without `finger_meshes` (use
+        `build_imprint_scene`), so no imprint task silently gets box fingers.
     """
     if finger_meshes is None and task.finger.kind == "imprint":
         raise ConfigError(
@@ -647,8 +652,6 @@ def export_imprint_stls(fingers, out_dir, *, units: str = "mm") -> list:
     Returns:
       The two paths.
     """
-    from pathlib import Path
-
     scales = {"m": 1.0, "mm": 1e3}
     if units not in scales:
         raise ValueError(f"export_imprint_stls: units = {units!r} is not allowed: 'm' or 'mm'")
