@@ -102,7 +102,7 @@ def bench_mjx(size: str) -> list[dict]:
         steps = len(grasp.control_schedule(task))
         mx = mjx.put_model(sc.model, impl=impl)
         bm, axes = scene.apply_designs_mjx(mx, sc, jax.tree_util.tree_map(jnp.asarray, params))
-        d0 = grasp.make_template_data(mx, impl, n)
+        d0 = grasp.make_template_data(sc.model, impl, n)
         fn = jax.jit(lambda m, p: grasp.simulate_mjx(m, axes, sc, task, p, data=d0))
         pj = jnp.asarray(perts)
         result = {}

@@ -30,6 +30,7 @@ __all__ = [
     "EngineSpec",
     "VisionSpec",
     "OptimizeSpec",
+    "ParallelSpec",
     "TaskSpec",
     "load_task",
     "apply_overrides",
@@ -479,6 +480,7 @@ class TaskSpec:
     engine: EngineSpec = EngineSpec()
     vision: VisionSpec = VisionSpec()
     optimize: OptimizeSpec = OptimizeSpec()
+    parallel: ParallelSpec = ParallelSpec()
 
 
 # ---------------------------------------------------------------------------------------------
