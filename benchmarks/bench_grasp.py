@@ -91,43 +91,42 @@ def bench_c(size: str) -> list[dict]:
     ]
 
 
-def bench_mjx(size: str) -> list[dict]:
+def _bench_mjx_one(n: int, repeats: int, impl: str) -> dict:
     from mujoco import mjx
 
+    task, sc, perts, params = _setup(n)
+    steps = len(grasp.control_schedule(task))
+    mx = mjx.put_model(sc.model, impl=impl)
+    bm, axes = scene.apply_designs_mjx(mx, sc, jax.tree_util.tree_map(jnp.asarray, params))
+    d0 = grasp.make_template_data(sc.model, impl, n)
+    fn = jax.jit(lambda m, p: grasp.simulate_mjx(m, axes, sc, task, p, data=d0))
+    pj = jnp.asarray(perts)
+    result = {}
+
+    def run():
+        result["snaps"] = jax.block_until_ready(fn(bm, pj))
+
+    t = time_fn(run, repeats=repeats, warmup=1)
+    stats = jax.devices()[0].memory_stats() or {}
+    snaps = jax.tree_util.tree_map(np.asarray, result["snaps"])
+    print(f"  mjx batch {n}: {n / t['run_s_median']:.0f} rollouts/s", flush=True)
+    return record(
+        "grasp_mjx",
+        engine=f"mjx-{impl}",
+        batch=n,
+        steps=steps,
+        rollouts_per_s=n / t["run_s_median"],
+        steps_per_s=n * steps / t["run_s_median"],
+        peak_bytes=stats.get("peak_bytes_in_use"),
+        **t,
+        **_quality(sc, task, snaps, params.stroke),
+    )
+
+
+def bench_mjx(size: str) -> list[dict]:
     cfg = _sizes(size)
     impl = os.environ.get("MJXGRIP_BENCH_IMPL", "jax")
-    recs = []
-    for n in cfg["mjx"]:
-        task, sc, perts, params = _setup(n)
-        steps = len(grasp.control_schedule(task))
-        mx = mjx.put_model(sc.model, impl=impl)
-        bm, axes = scene.apply_designs_mjx(mx, sc, jax.tree_util.tree_map(jnp.asarray, params))
-        d0 = grasp.make_template_data(sc.model, impl, n)
-        fn = jax.jit(lambda m, p: grasp.simulate_mjx(m, axes, sc, task, p, data=d0))
-        pj = jnp.asarray(perts)
-        result = {}
-
-        def run():
-            result["snaps"] = jax.block_until_ready(fn(bm, pj))
-
-        t = time_fn(run, repeats=cfg["repeats"], warmup=1)
-        stats = jax.devices()[0].memory_stats() or {}
-        snaps = jax.tree_util.tree_map(np.asarray, result["snaps"])
-        recs.append(
-            record(
-                "grasp_mjx",
-                engine=f"mjx-{impl}",
-                batch=n,
-                steps=steps,
-                rollouts_per_s=n / t["run_s_median"],
-                steps_per_s=n * steps / t["run_s_median"],
-                peak_bytes=stats.get("peak_bytes_in_use"),
-                **t,
-                **_quality(sc, task, snaps, params.stroke),
-            )
-        )
-        print(f"  mjx batch {n}: {n / t['run_s_median']:.0f} rollouts/s", flush=True)
-    return recs
+    return [_bench_mjx_one(n, cfg["repeats"], impl) for n in cfg["mjx"]]
 
 
 def bench_ratio(size: str) -> list[dict]:

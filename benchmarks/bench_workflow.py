@@ -38,9 +38,17 @@ def bench_context(size: str) -> list[dict]:
     t2 = time.perf_counter()
     table, model = api._vision_state(api._vision_key(task))
     t3 = time.perf_counter()
-    return [record("task_context", scene_s=t1 - t0, render_s=t2 - t1, table_and_runtime_s=t3 - t2,
-                   num_scenes=int(table.scores.shape[0]), num_fine_angles=int(table.scores.shape[1]),
-                   runtime_model=vision.runtime_model_to_dict(model))]
+    return [
+        record(
+            "task_context",
+            scene_s=t1 - t0,
+            render_s=t2 - t1,
+            table_and_runtime_s=t3 - t2,
+            num_scenes=int(table.scores.shape[0]),
+            num_fine_angles=int(table.scores.shape[1]),
+            runtime_model=vision.runtime_model_to_dict(model),
+        )
+    ]
 
 
 def bench_workflow(size: str) -> list[dict]:
@@ -53,8 +61,7 @@ def bench_workflow(size: str) -> list[dict]:
     )
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        rep = workflow.run(task, Path(tmp), progress=False, preset_given=True,
-                           optimize_always=True)
+        rep = workflow.run(task, Path(tmp), progress=False, preset_given=True, optimize_always=True)
         opt = json.loads((Path(tmp) / "optimization.json").read_text())
     wall = time.perf_counter() - t0
     per_gen = opt["timing"]["generation_s_this_session"]

@@ -19,7 +19,10 @@ _LIBS = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "warp-lang", "opencv-python-he
 def _commit() -> str:
     try:
         return subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True,
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
             cwd=os.path.dirname(__file__),
         ).stdout.strip()
     except Exception:

@@ -34,7 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxgrip import geometry, grasp, optimize, scene as scene_lib
+from mjxgrip import geometry, grasp, optimize
+from mjxgrip import scene as scene_lib
 from mjxgrip.config import OptimizeSpec, TaskSpec, task_to_dict
 
 log = logging.getLogger("mjxgrip")
@@ -136,8 +137,9 @@ def _runtime_model(task: TaskSpec):
     # Four template counts, a line fitted with non-negative slope and intercept: on a loaded
     # machine an unconstrained fit of a few noisy timings can come out with a negative slope.
     images, _ = vision.render_scene_set(jax.random.key(spec.seed + 1), task, spec.runtime_images)
-    rt = measure_runtime(task, (20.0, 10.0, 5.0, 2.5), np.asarray(images), backends=("jax",),
-                         repeats=3)
+    rt = measure_runtime(
+        task, (20.0, 10.0, 5.0, 2.5), np.asarray(images), backends=("jax",), repeats=3
+    )
     n = np.asarray(rt["num_templates"], np.float64)
     t = np.asarray(rt["jax_s"], np.float64)
     (icpt, slope), _ = nnls(np.stack([np.ones_like(n), n], -1), t)
@@ -171,14 +173,20 @@ def _vision_state(vtask: TaskSpec) -> tuple[Any, Any]:
     t1 = time.perf_counter()
     model = _runtime_model(vtask)
     t2 = time.perf_counter()
-    log.info("vision table (%d scenes x %d angles) %.1f s, runtime model %.1f s",
-             table.scores.shape[0], table.scores.shape[1], t1 - t0, t2 - t1)
+    log.info(
+        "vision table (%d scenes x %d angles) %.1f s, runtime model %.1f s",
+        table.scores.shape[0],
+        table.scores.shape[1],
+        t1 - t0,
+        t2 - t1,
+    )
     return table, model
 
 
 @functools.lru_cache(maxsize=8)
 def task_context(task: TaskSpec) -> TaskContext:
-    """Build (once per task) the scene, MJX model, perturbation grid, vision table, runtime model."""
+    """Build (once per task) the scene, MJX model, perturbation grid, vision table and runtime
+    model."""
     grasp.check_grid_centred(task.perturb)
     engine = resolve_engine(task)
     sc = scene_lib.build_scene(task)
@@ -245,9 +253,7 @@ def check_design(design: Design, task: TaskSpec) -> None:
             f"design.vision.theta_step_rad[{i}] = {step[i]!r} is out of range: allowed "
             f"[{lo:.6g}, {hi:.6g}] rad ({math.degrees(lo):g}..{math.degrees(hi):g} deg)"
         )
-    geometry.check_finger_params(
-        jax.tree_util.tree_map(np.asarray, design.finger), task.finger.cut
-    )
+    geometry.check_finger_params(jax.tree_util.tree_map(np.asarray, design.finger), task.finger.cut)
 
 
 @functools.lru_cache(maxsize=8)
@@ -269,8 +275,9 @@ def _rollouts(ctx: TaskContext, finger: geometry.FingerParams, perts: jax.Array)
     task, sc = ctx.task, ctx.scene
     if ctx.engine == "mjx":
         bm, axes = scene_lib.apply_designs_mjx(ctx.mjx_model, sc, finger)
-        data = grasp.make_template_data(ctx.mjx_model, task.engine.impl,
-                                        perts.shape[0] * perts.shape[1])
+        data = grasp.make_template_data(
+            ctx.mjx_model, task.engine.impl, perts.shape[0] * perts.shape[1]
+        )
         return grasp.simulate_mjx(bm, axes, sc, task, perts, data=data)
 
     d, p = perts.shape[0], perts.shape[1]
@@ -374,8 +381,9 @@ def evaluate_batch(key: jax.Array, design: Design, *, task: TaskSpec) -> Metrics
         g = ctx.grid.shape[0]
         grid_out = jax.tree_util.tree_map(lambda x: x[:, :g], out)
         am = grasp.alignment_metrics(grid_out, jnp.asarray(ctx.grid))
-        box = grasp.capability_box(grid_out.aligned.reshape((num_designs,) + ctx.grid_shape),
-                                   task.perturb)
+        box = grasp.capability_box(
+            grid_out.aligned.reshape((num_designs,) + ctx.grid_shape), task.perturb
+        )
         comp = out.aligned[:, g:].mean(-1)
 
     with jax.named_scope("manufacturing"):
@@ -426,12 +434,21 @@ def _plot_outcome_map(path: Path, aligned, status, grid_shape, spec, box, title:
     dt = math.degrees(ts[1] - ts[0]) / 2 if len(ts) > 1 else 0.5
     dx = (xs[1] - xs[0]) * 1e3 / 2 if len(xs) > 1 else 0.5
     ext = [ext[0] - dt, ext[1] + dt, ext[2] - dx, ext[3] + dx]
-    im = axes[0].imshow(frac, origin="lower", aspect="auto", extent=ext, vmin=0, vmax=1,
-                        cmap="viridis")
+    im = axes[0].imshow(
+        frac, origin="lower", aspect="auto", extent=ext, vmin=0, vmax=1, cmap="viridis"
+    )
     hx, hy, ht = (float(v) for v in box)
-    axes[0].add_patch(plt.Rectangle((-math.degrees(ht), -hx * 1e3), 2 * math.degrees(ht),
-                                    2 * hx * 1e3, fill=False, ec="red", lw=2,
-                                    label=f"capability box (+-{hy * 1e3:.1f} mm in y)"))
+    axes[0].add_patch(
+        plt.Rectangle(
+            (-math.degrees(ht), -hx * 1e3),
+            2 * math.degrees(ht),
+            2 * hx * 1e3,
+            fill=False,
+            ec="red",
+            lw=2,
+            label=f"capability box (+-{hy * 1e3:.1f} mm in y)",
+        )
+    )
     axes[0].set_xlabel("perturbation dtheta [deg]")
     axes[0].set_ylabel("perturbation dx (closing axis) [mm]")
     axes[0].set_title("fraction aligned (over dy)")
@@ -443,8 +460,16 @@ def _plot_outcome_map(path: Path, aligned, status, grid_shape, spec, box, title:
     ext2 = [ext[0], ext[1], ys[0] * 1e3 - 0.5, ys[-1] * 1e3 + 0.5]
     shown = np.where(np.asarray(aligned).reshape(grid_shape)[mid], -1, cls)
     cmap2 = matplotlib.colors.ListedColormap(["#1d3557"] + list(cmap.colors))
-    axes[1].imshow(shown + 1, origin="lower", aspect="auto", extent=ext2, vmin=0, vmax=5,
-                   cmap=cmap2, interpolation="nearest")
+    axes[1].imshow(
+        shown + 1,
+        origin="lower",
+        aspect="auto",
+        extent=ext2,
+        vmin=0,
+        vmax=5,
+        cmap=cmap2,
+        interpolation="nearest",
+    )
     axes[1].set_xlabel("perturbation dtheta [deg]")
     axes[1].set_ylabel("perturbation dy (lateral) [mm]")
     names = ["aligned", "success, misaligned", "slipped", "dropped", "missed", "sim failure"]
@@ -457,9 +482,7 @@ def _plot_outcome_map(path: Path, aligned, status, grid_shape, spec, box, title:
     plt.close(fig)
 
 
-def align_report(
-    task: TaskSpec, out_dir: str | Path, *, progress: bool = True
-) -> dict[str, Any]:
+def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) -> dict[str, Any]:
     """`mjxgrip align`: the alignment capability of the task's finger over the perturbation grid.
 
     Writes into `out_dir`: `outcome_map.png` (fraction aligned over dx x dtheta with the
@@ -492,29 +515,39 @@ def align_report(
     t0 = time.perf_counter()
     bar = tqdm(total=len(perts), desc=f"grasps ({engine})", unit="grasp", disable=not progress)
     if engine == "c":
-        snaps = grasp.simulate_c(sc, task, batch, perts, num_threads=task.engine.num_threads,
-                                 chunk=256, progress=bar.update)
+        snaps = grasp.simulate_c(
+            sc,
+            task,
+            batch,
+            perts,
+            num_threads=task.engine.num_threads,
+            chunk=256,
+            progress=bar.update,
+        )
     else:
         from mujoco import mjx
 
         mx = mjx.put_model(sc.model, impl=task.engine.impl)
         bm, axes = scene_lib.apply_designs_mjx(mx, sc, jax.tree_util.tree_map(jnp.asarray, batch))
-        fn = jax.jit(lambda m, p: grasp.simulate_mjx(m, axes, sc, task, p))
         chunk = 8192
+        d0 = grasp.make_template_data(sc.model, task.engine.impl, min(chunk, len(perts)))
+        fn = jax.jit(lambda m, p: grasp.simulate_mjx(m, axes, sc, task, p, data=d0))
         parts = []
         for s in range(0, len(perts), chunk):
             p = perts[s : s + chunk]
             pad = chunk - len(p) if len(perts) > chunk else 0
             res = fn(bm, jnp.asarray(np.concatenate([p, np.zeros((pad, 3), np.float32)])))
-            parts.append(jax.tree_util.tree_map(lambda x, n=len(p): np.asarray(x)[:, :n], res))
+            num = len(p)
+            parts.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:, :num], res))  # noqa: B023
             bar.update(len(p))
         snaps = grasp.Snapshots(*(np.concatenate(xs, axis=1) for xs in zip(*parts, strict=True)))
     bar.close()
     sim_s = time.perf_counter() - t0
     outc = grasp.classify(sc, task, snaps, batch.stroke, nominal=centre)
     am = grasp.alignment_metrics(outc, perts)
-    box = np.asarray(grasp.capability_box(np.asarray(outc.aligned).reshape((1,) + shape),
-                                          task.perturb))[0]
+    box = np.asarray(
+        grasp.capability_box(np.asarray(outc.aligned).reshape((1,) + shape), task.perturb)
+    )[0]
     status = np.asarray(outc.status)[0]
     counts = {s.name.lower(): int((status == s).sum()) for s in grasp.Status}
     blank = float(params.length * params.width * params.depth)
@@ -541,8 +574,9 @@ def align_report(
         "finger": {
             "volume_mm3": float(geometry.finger_volume(params, task.finger.cut)) * 1e9,
             "volume_index": float(geometry.volume_index(params, task.finger.cut, 2 * blank)),
-            "stress_index": float(geometry.stress_index(params, task.finger.cut,
-                                                        task.align.stress_limit_mpa * 1e6)),
+            "stress_index": float(
+                geometry.stress_index(params, task.finger.cut, task.align.stress_limit_mpa * 1e6)
+            ),
         },
         "config": task_to_dict(task),
     }
@@ -552,12 +586,19 @@ def align_report(
     err = np.asarray(outc.error)[0]
     rows = ["dx_mm,dy_mm,dtheta_deg,status,aligned,err_x_mm,err_y_mm,err_theta_deg"]
     for p, s, a, e in zip(perts, status, np.asarray(outc.aligned)[0], err, strict=True):
-        rows.append(f"{p[0] * 1e3:.4f},{p[1] * 1e3:.4f},{math.degrees(p[2]):.4f},"
-                    f"{grasp.Status(int(s)).name.lower()},{int(a)},{e[0] * 1e3:.4f},"
-                    f"{e[1] * 1e3:.4f},{math.degrees(e[2]):.4f}")
+        rows.append(
+            f"{p[0] * 1e3:.4f},{p[1] * 1e3:.4f},{math.degrees(p[2]):.4f},"
+            f"{grasp.Status(int(s)).name.lower()},{int(a)},{e[0] * 1e3:.4f},"
+            f"{e[1] * 1e3:.4f},{math.degrees(e[2]):.4f}"
+        )
     (out / "outcomes.csv").write_text("\n".join(rows) + "\n")
     _plot_outcome_map(
-        out / "outcome_map.png", np.asarray(outc.aligned)[0], status, shape, task.perturb, box,
+        out / "outcome_map.png",
+        np.asarray(outc.aligned)[0],
+        status,
+        shape,
+        task.perturb,
+        box,
         f"{'imprint' if imprint else task.finger.cut} finger: aligned "
         f"{metrics['alignment_rate']:.1%}, box "
         f"+-{box[0] * 1e3:.1f} mm x +-{box[1] * 1e3:.1f} mm x +-{math.degrees(box[2]):.1f} deg",

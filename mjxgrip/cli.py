@@ -46,8 +46,15 @@ def cmd_align(args) -> int:
     _print_summary(
         f"alignment capability -> {args.out}",
         m,
-        ["engine", "num_grasps", "success_rate", "alignment_rate", "variance_alignment",
-         "capability_box", "status_counts"],
+        [
+            "engine",
+            "num_grasps",
+            "success_rate",
+            "alignment_rate",
+            "variance_alignment",
+            "capability_box",
+            "status_counts",
+        ],
     )
     return 0
 
@@ -74,9 +81,12 @@ def cmd_calibrate(args) -> int:
     try:
         cols, rows = (int(v) for v in args.board.lower().split("x"))
     except ValueError:
-        raise ConfigError(f"--board {args.board!r} must look like COLSxROWS (inner corners)") from None
-    res = calibrate_cli(args.images, board_cols=cols, board_rows=rows, square_mm=args.square_mm,
-                        out_path=args.out)
+        raise ConfigError(
+            f"--board {args.board!r} must look like COLSxROWS (inner corners)"
+        ) from None
+    res = calibrate_cli(
+        args.images, board_cols=cols, board_rows=rows, square_mm=args.square_mm, out_path=args.out
+    )
     print(json.dumps(res, indent=2, default=str))
     return 0
 
@@ -84,15 +94,21 @@ def cmd_calibrate(args) -> int:
 def cmd_run(args) -> int:
     from mjxgrip.workflow import run
 
-    res = run(_task(args), Path(args.out), resume=args.resume, progress=not args.quiet,
-              preset_given=args.config is not None or bool(args.set))
+    res = run(
+        _task(args),
+        Path(args.out),
+        resume=args.resume,
+        progress=not args.quiet,
+        preset_given=args.config is not None or bool(args.set),
+    )
     print(res["summary_text"])
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="mjxgrip", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="mjxgrip", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="evaluate, decide 'can compensate?', optimize, report")
     _add_common(r, "mjxgrip_run")

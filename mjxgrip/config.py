@@ -39,6 +39,26 @@ __all__ = [
 ]
 
 
+# The finger's parameters (mjxgrip.geometry.FingerParams fields), in order.
+FINGER_FIELDS = (
+    "length",
+    "width",
+    "depth",
+    "chfdepth",
+    "chfangle",
+    "cutdepth",
+    "cutangle",
+    "cutfill",
+    "cutwidth",
+    "wallangle1",
+    "wallangle2",
+    "tcpoffset",
+    "jawdist",
+    "stroke",
+    "force",
+)
+
+
 class ConfigError(ValueError):
     """A config file, override or spec value is invalid; the message names the field."""
 
@@ -50,7 +70,9 @@ def _check_range(section: str, name: str, value: float, lo: float, hi: float) ->
 
 def _check_choice(section: str, name: str, value: str, allowed: Sequence[str]) -> None:
     if value not in allowed:
-        raise ConfigError(f"{section}.{name} = {value!r} is not allowed: choose one of {list(allowed)}")
+        raise ConfigError(
+            f"{section}.{name} = {value!r} is not allowed: choose one of {list(allowed)}"
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +93,9 @@ class PartSpec:
         _check_range("part", "max_hulls", self.max_hulls, 1, 64)
         _check_range("part", "max_hull_vertices", self.max_hull_vertices, 8, 256)
         if self.kind == "mesh" and not self.path:
-            raise ConfigError("part.path is empty: part.kind = 'mesh' needs the path of an STL/OBJ file")
+            raise ConfigError(
+                "part.path is empty: part.kind = 'mesh' needs the path of an STL/OBJ file"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -343,8 +367,13 @@ class VisionSpec:
         r("vision", "background_contrast", self.background_contrast, 0.0, 0.5)
         r("vision", "texture_beta", self.texture_beta, 0.0, 4.0)
         r("vision", "texture_min_wavelength_px", self.texture_min_wavelength_px, 2.0, 1e4)
-        r("vision", "texture_max_wavelength_px", self.texture_max_wavelength_px,
-          self.texture_min_wavelength_px, 1e5)
+        r(
+            "vision",
+            "texture_max_wavelength_px",
+            self.texture_max_wavelength_px,
+            self.texture_min_wavelength_px,
+            1e5,
+        )
         r("vision", "blur_sigma_px", self.blur_sigma_px, 0.0, 10.0)
         r("vision", "noise_std", self.noise_std, 0.0, 0.5)
         r("vision", "gain_std", self.gain_std, 0.0, 0.5)
@@ -413,11 +442,8 @@ class OptimizeSpec:
         _check_range("optimize", "margin_weight", self.margin_weight, 0.0, 1e6)
         _check_range("optimize", "checkpoint_every", self.checkpoint_every, 0, 100_000)
         _check_range("optimize", "max_theta_step_deg", self.max_theta_step_deg, 0.1, 90.0)
-        allowed = ("length", "width", "depth", "chfdepth", "chfangle", "cutdepth", "cutangle",
-                   "cutfill", "cutwidth", "wallangle1", "wallangle2", "tcpoffset", "jawdist",
-                   "stroke", "force")
         for name in self.finger_params:
-            _check_choice("optimize", "finger_params[]", name, allowed)
+            _check_choice("optimize", "finger_params[]", name, FINGER_FIELDS)
         if len(set(self.finger_params)) != len(self.finger_params):
             raise ConfigError(f"optimize.finger_params = {list(self.finger_params)} has duplicates")
 
@@ -541,7 +567,7 @@ def _build_section(section: str, cls: type, base: Any, values: Mapping[str, Any]
 
 
 def apply_overrides(task: TaskSpec, overrides: Mapping[str, Mapping[str, Any]]) -> TaskSpec:
-    """Return `task` with `{section: {key: value}}` overrides applied; unknown names are rejected."""
+    """Return `task` with `{section: {key: value}}` overrides applied (unknown names rejected)."""
     sections = _section_types()
     replaced = {}
     for section, values in overrides.items():
@@ -620,6 +646,9 @@ def load_task(path: str | Path | None = None, overrides: Sequence[str] = ()) -> 
 def task_to_dict(task: TaskSpec) -> dict[str, dict[str, Any]]:
     """The resolved task as plain data (for JSON reports)."""
     return {
-        f.name: {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(getattr(task, f.name)).items()}
+        f.name: {
+            k: (list(v) if isinstance(v, tuple) else v)
+            for k, v in dataclasses.asdict(getattr(task, f.name)).items()
+        }
         for f in dataclasses.fields(task)
     }

@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import trimesh
 
+from mjxgrip import config as _config
 from mjxgrip.config import FingerSpec, PartSpec
 
 __all__ = [
@@ -109,23 +110,7 @@ def default_part_mesh() -> trimesh.Trimesh:
 
 CUT_FAMILIES = ("flat", "v", "flat_v", "trapezoid")
 
-FINGER_FIELDS = (
-    "length",
-    "width",
-    "depth",
-    "chfdepth",
-    "chfangle",
-    "cutdepth",
-    "cutangle",
-    "cutfill",
-    "cutwidth",
-    "wallangle1",
-    "wallangle2",
-    "tcpoffset",
-    "jawdist",
-    "stroke",
-    "force",
-)
+FINGER_FIELDS = _config.FINGER_FIELDS
 
 _DEG = math.pi / 180.0
 

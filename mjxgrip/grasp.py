@@ -27,7 +27,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjxgrip import geometry, scene as scene_lib
+from mjxgrip import geometry
+from mjxgrip import scene as scene_lib
 from mjxgrip.config import ConfigError, PerturbSpec, TaskSpec
 
 __all__ = [
@@ -260,15 +261,16 @@ WARP_CONTACTS_PER_WORLD = 64  # naconmax per rollout for MJX-Warp (14 box-part p
 WARP_NJMAX = 256  # constraint rows per rollout for MJX-Warp
 
 
-def make_template_data(mx: Any, impl: str, num_rollouts: int) -> Any:
+def make_template_data(model: mujoco.MjModel, impl: str, num_rollouts: int) -> Any:
     """An unbatched mjx.Data to start every rollout from (None for the JAX implementation, where
-    each rollout makes its own). MJX-Warp sizes contact buffers over all worlds at once."""
+    each rollout makes its own). MJX-Warp sizes contact buffers over all worlds at once and
+    builds its data from the C MjModel."""
     if impl != "warp":
         return None
     from mujoco import mjx
 
     return mjx.make_data(
-        mx, impl="warp", naconmax=WARP_CONTACTS_PER_WORLD * num_rollouts, njmax=WARP_NJMAX
+        model, impl="warp", naconmax=WARP_CONTACTS_PER_WORLD * num_rollouts, njmax=WARP_NJMAX
     )
 
 
@@ -380,7 +382,9 @@ def classify(
     pose_l = _in_hand(scene, task, qpos_l)
     pose_h = _in_hand(scene, task, qpos_h)
     expected_t = _phase_ends(task)[-1] * task.sim.timestep_s + task.sim.timestep_s
-    blowup = jnp.abs(jnp.asarray(snaps.time_hold, jnp.float32) - expected_t) > 0.5 * task.sim.timestep_s
+    blowup = (
+        jnp.abs(jnp.asarray(snaps.time_hold, jnp.float32) - expected_t) > 0.5 * task.sim.timestep_s
+    )
     blowup |= jnp.max(jnp.abs(jnp.where(jnp.isfinite(qvel_h), qvel_h, 1e3)), -1) > 5.0
     blowup |= jnp.linalg.norm(part_h[..., :2], axis=-1) > 0.2
     blowup |= pose_h[..., 3] > 0.05  # the part above the hand: launched
@@ -492,8 +496,14 @@ def capability_box(aligned_grid: jax.Array, spec: PerturbSpec) -> jax.Array:
         return s[..., i, j, k]
 
     count = (
-        at(x1, y1, t1) - at(x0, y1, t1) - at(x1, y0, t1) - at(x1, y1, t0)
-        + at(x0, y0, t1) + at(x0, y1, t0) + at(x1, y0, t0) - at(x0, y0, t0)
+        at(x1, y1, t1)
+        - at(x0, y1, t1)
+        - at(x1, y0, t1)
+        - at(x1, y1, t0)
+        + at(x0, y0, t1)
+        + at(x0, y1, t0)
+        + at(x1, y0, t0)
+        - at(x0, y0, t0)
     )
     step = lambda v: (v[1] - v[0]) if len(v) > 1 else 0.0  # noqa: E731
     hx = (a + 0.5) * step(xs)
@@ -501,7 +511,8 @@ def capability_box(aligned_grid: jax.Array, spec: PerturbSpec) -> jax.Array:
     ht = (c + 0.5) * step(ts)
     rng = lambda v: max(float(v[-1] - v[0]), 1e-12)  # noqa: E731
     vol = jnp.broadcast_to(
-        (jnp.maximum(hx, 1e-12) / rng(xs)) * (jnp.maximum(hy, 1e-12) / rng(ys))
+        (jnp.maximum(hx, 1e-12) / rng(xs))
+        * (jnp.maximum(hy, 1e-12) / rng(ys))
         * (jnp.maximum(ht, 1e-12) / rng(ts)),
         count.shape,
     )

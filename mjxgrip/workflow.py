@@ -106,15 +106,20 @@ def population(task: TaskSpec) -> int:
 
 
 def num_grasps(task: TaskSpec) -> int:
-    return int(np.prod([a[2] for a in (task.perturb.x_mm, task.perturb.y_mm,
-                                       task.perturb.theta_deg)])) + task.align.num_compensation_grasps
+    return (
+        int(np.prod([a[2] for a in (task.perturb.x_mm, task.perturb.y_mm, task.perturb.theta_deg)]))
+        + task.align.num_compensation_grasps
+    )
 
 
 def _metrics_dict(m: api.Metrics, i: int = 0) -> dict[str, Any]:
     d = {k: np.asarray(v)[i].tolist() for k, v in m._asdict().items()}
     box = d.pop("capability_box")
-    d["capability_box"] = {"dx_mm": box[0] * 1e3, "dy_mm": box[1] * 1e3,
-                           "dtheta_deg": math.degrees(box[2])}
+    d["capability_box"] = {
+        "dx_mm": box[0] * 1e3,
+        "dy_mm": box[1] * 1e3,
+        "dtheta_deg": math.degrees(box[2]),
+    }
     d["theta_step_deg"] = None
     d["vision_angle_std_deg"] = math.degrees(d["vision_angle_std_rad"])
     d["vision_pos_std_mm"] = d["vision_pos_std_m"] * 1e3
@@ -151,8 +156,11 @@ def _fig1(path: Path, task: TaskSpec, design: api.Design, title: str) -> dict:
     ctx = api.task_context(task)
     step = jnp.asarray(design.vision.theta_step_rad)[0]
     errors = vision.errors_for_step(ctx.table, step)
-    vis = np.asarray(api._vision_perturbations(jax.random.key(0), ctx, errors,
-                                              task.align.num_compensation_grasps))
+    vis = np.asarray(
+        api._vision_perturbations(
+            jax.random.key(0), ctx, errors, task.align.num_compensation_grasps
+        )
+    )
     out = _grid_outcomes(task, design, vis)
     g = ctx.grid.shape[0]
     shape = ctx.grid_shape
@@ -161,12 +169,29 @@ def _fig1(path: Path, task: TaskSpec, design: api.Design, title: str) -> dict:
     fig, ax = plt.subplots(figsize=(7, 5))
     dy = (ys[1] - ys[0]) * 1e3 / 2 if len(ys) > 1 else 0.5
     dt = math.degrees(ts[1] - ts[0]) / 2 if len(ts) > 1 else 0.5
-    ax.imshow(al.astype(float), origin="lower", aspect="auto", cmap="Blues", vmin=0, vmax=1.4,
-              extent=[math.degrees(ts[0]) - dt, math.degrees(ts[-1]) + dt,
-                      ys[0] * 1e3 - dy, ys[-1] * 1e3 + dy])
+    ax.imshow(
+        al.astype(float),
+        origin="lower",
+        aspect="auto",
+        cmap="Blues",
+        vmin=0,
+        vmax=1.4,
+        extent=[
+            math.degrees(ts[0]) - dt,
+            math.degrees(ts[-1]) + dt,
+            ys[0] * 1e3 - dy,
+            ys[-1] * 1e3 + dy,
+        ],
+    )
     va = out.aligned[g:]
-    ax.scatter(np.degrees(vis[:, 2]), vis[:, 1] * 1e3, s=6, c=np.where(va, "tab:red", "black"),
-               alpha=0.6, label="vision errors as grasp perturbations (black: not aligned)")
+    ax.scatter(
+        np.degrees(vis[:, 2]),
+        vis[:, 1] * 1e3,
+        s=6,
+        c=np.where(va, "tab:red", "black"),
+        alpha=0.6,
+        label="vision errors as grasp perturbations (black: not aligned)",
+    )
     ax.set_xlabel("dtheta [deg]")
     ax.set_ylabel("dy [mm]")
     ax.set_title(title, fontsize=9)
@@ -189,35 +214,55 @@ def _fig3(path: Path, task: TaskSpec, chosen_deg: list[tuple[str, float]]) -> li
     ctx = api.task_context(task)
     lo, hi = api._step_bounds(task)
     steps = np.geomspace(max(lo, math.radians(0.5)), hi, 12).astype(np.float32)
-    fn = jax.jit(jax.vmap(lambda s: api._vision_stats(ctx.table,
-                                                      vision.errors_for_step(ctx.table, s), s)))
+    fn = jax.jit(
+        jax.vmap(lambda s: api._vision_stats(ctx.table, vision.errors_for_step(ctx.table, s), s))
+    )
     stats = fn(jnp.asarray(steps))
     num = vision.num_templates_for_step(jnp.asarray(steps), ctx.table.range_rad)
     runtime = np.asarray(vision.predict_runtime_s(ctx.runtime_model, num))
     rows = [
-        {"theta_step_deg": math.degrees(float(s)), "num_templates": int(n),
-         "angle_std_deg": math.degrees(float(a)), "pos_std_mm": float(p) * 1e3,
-         "gross_rate": float(g), "runtime_ms": float(r) * 1e3}
-        for s, n, a, p, g, r in zip(steps, np.asarray(num), *(np.asarray(x) for x in
-                                                               (stats[0], stats[1], stats[4])),
-                                    runtime, strict=True)
+        {
+            "theta_step_deg": math.degrees(float(s)),
+            "num_templates": int(n),
+            "angle_std_deg": math.degrees(float(a)),
+            "pos_std_mm": float(p) * 1e3,
+            "gross_rate": float(g),
+            "runtime_ms": float(r) * 1e3,
+        }
+        for s, n, a, p, g, r in zip(
+            steps,
+            np.asarray(num),
+            *(np.asarray(x) for x in (stats[0], stats[1], stats[4])),
+            runtime,
+            strict=True,
+        )
     ]
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    ax.plot([r["num_templates"] for r in rows], [r["runtime_ms"] for r in rows], "o-",
-            color="tab:blue", label=f"runtime ({ctx.runtime_model.label or 'model'})")
+    ax.plot(
+        [r["num_templates"] for r in rows],
+        [r["runtime_ms"] for r in rows],
+        "o-",
+        color="tab:blue",
+        label=f"runtime ({ctx.runtime_model.label or 'model'})",
+    )
     ax.set_xscale("log")
     ax.set_xlabel("templates N (rotation range / step)")
     ax.set_ylabel("runtime per pick [ms]", color="tab:blue")
     ax2 = ax.twinx()
-    ax2.plot([r["num_templates"] for r in rows], [r["angle_std_deg"] for r in rows], "s-",
-             color="tab:red", label="angle error std")
+    ax2.plot(
+        [r["num_templates"] for r in rows],
+        [r["angle_std_deg"] for r in rows],
+        "s-",
+        color="tab:red",
+        label="angle error std",
+    )
     ax2.set_ylabel("angle error std [deg]", color="tab:red")
     for label, deg in chosen_deg:
-        n = float(vision.num_templates_for_step(jnp.float32(math.radians(deg)),
-                                                ctx.table.range_rad))
+        n = float(
+            vision.num_templates_for_step(jnp.float32(math.radians(deg)), ctx.table.range_rad)
+        )
         ax.axvline(n, ls="--", color="gray")
-        ax.text(n, ax.get_ylim()[1], f" {label}: {deg:.2f} deg", rotation=90, va="top",
-                fontsize=7)
+        ax.text(n, ax.get_ylim()[1], f" {label}: {deg:.2f} deg", rotation=90, va="top", fontsize=7)
     ax.set_title("vision: runtime and angle error against the rotation quantization")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -253,8 +298,11 @@ def run(
         print(budget_msg, flush=True)
     init = api.initial_design(task)
     api.check_design(init, task)
-    print(f"preparing the task (engine {api.resolve_engine(task)}: scene, vision table of "
-          f"{task.align.num_vision_scenes} scenes, runtime model)...", flush=True)
+    print(
+        f"preparing the task (engine {api.resolve_engine(task)}: scene, vision table of "
+        f"{task.align.num_vision_scenes} scenes, runtime model)...",
+        flush=True,
+    )
     t0 = time.perf_counter()
     api.task_context(task)
     prep_s = time.perf_counter() - t0
@@ -262,9 +310,16 @@ def run(
     objective = JointObjective(task)
     x0 = design_to_unit(init, task)
     names = [n for n, _, _ in _space(task)]
-    res = optimize.run_workflow(task, out, evaluate=objective, x0=x0, param_names=names,
-                                resume=resume, progress=progress,
-                                optimize_if_compensates=optimize_always)
+    res = optimize.run_workflow(
+        task,
+        out,
+        evaluate=objective,
+        x0=x0,
+        param_names=names,
+        resume=resume,
+        progress=progress,
+        optimize_if_compensates=optimize_always,
+    )
     best = unit_to_design(jnp.asarray(res.best_unit)[None], task)
     eval_key = optimize.generation_keys(jax.random.key(task.optimize.seed), 0)[1]
     evaluate = api.jitted_evaluate(task)
@@ -278,15 +333,24 @@ def run(
     can_init = init_d["compensation_rate"] >= target
     can_final = final_d["compensation_rate"] >= target
 
-    geometry.export_finger_stl(best.finger._replace(
-        **{k: v[0] for k, v in best.finger._asdict().items()}), task.finger.cut,
-        out / "finger_optimized.stl", units="mm")
-    fig1 = _fig1(out / "fig1_overlay.png", task, best,
-                 f"optimized: step {final_design['theta_step_deg']:.2f} deg, compensation "
-                 f"{final_d['compensation_rate']:.1%} (target {target:.0%})")
-    fig3 = _fig3(out / "fig3_quantization.png", task,
-                 [("initial", init_design["theta_step_deg"]),
-                  ("optimized", final_design["theta_step_deg"])])
+    geometry.export_finger_stl(
+        best.finger._replace(**{k: v[0] for k, v in best.finger._asdict().items()}),
+        task.finger.cut,
+        out / "finger_optimized.stl",
+        units="mm",
+    )
+    fig1 = _fig1(
+        out / "fig1_overlay.png",
+        task,
+        best,
+        f"optimized: step {final_design['theta_step_deg']:.2f} deg, compensation "
+        f"{final_d['compensation_rate']:.1%} (target {target:.0%})",
+    )
+    fig3 = _fig3(
+        out / "fig3_quantization.png",
+        task,
+        [("initial", init_design["theta_step_deg"]), ("optimized", final_design["theta_step_deg"])],
+    )
     lines = [
         "mjxgrip run: joint finger + vision design",
         f"task: part {task.part.kind}, finger cut {task.finger.cut}, target compensation "
@@ -305,9 +369,14 @@ def run(
             f"{'YES' if can_final else 'NO'}; stress index {final_d['stress_index']:.2f}, "
             f"sane {bool(final_d['sane'])}"
         )
-        lines.append("optimized finger: " + ", ".join(
-            f"{k}={final_design[k]:.4g}" for k in final_design
-            if any(k.startswith(n) for n in task.optimize.finger_params)))
+        lines.append(
+            "optimized finger: "
+            + ", ".join(
+                f"{k}={final_design[k]:.4g}"
+                for k in final_design
+                if any(k.startswith(n) for n in task.optimize.finger_params)
+            )
+        )
     else:
         lines.append("the initial design already compensates: no optimization needed")
     if budget_msg:
@@ -316,15 +385,24 @@ def run(
     lines.append(f"wall time {wall:.0f} s (task preparation {prep_s:.0f} s)")
     summary = "\n".join(lines)
     report = {
-        "decision": {"can_compensate_initially": can_init, "can_compensate_final": can_final,
-                     "target_rate": target, "optimized": bool(res.history)},
+        "decision": {
+            "can_compensate_initially": can_init,
+            "can_compensate_final": can_final,
+            "target_rate": target,
+            "optimized": bool(res.history),
+        },
         "initial": {"design": init_design, "metrics": init_d},
         "final": {"design": final_design, "metrics": final_d},
         "fig1": fig1,
         "fig3_quantization": fig3,
-        "optimization": {"json": res.paths.get("json"), "generations": len(res.history),
-                         "population": population(task), "grasps_per_design": num_grasps(task),
-                         "resumed_from": res.resumed_from, "pareto_front": res.pareto},
+        "optimization": {
+            "json": res.paths.get("json"),
+            "generations": len(res.history),
+            "population": population(task),
+            "grasps_per_design": num_grasps(task),
+            "resumed_from": res.resumed_from,
+            "pareto_front": res.pareto,
+        },
         "budget": budget_msg,
         "timing_s": {"wall": wall, "task_preparation": prep_s},
         "config": task_to_dict(task),

@@ -1,4 +1,4 @@
-"""evaluate_batch contract tests and the `mjxgrip run` workflow on the smoke task (CPU, C engine)."""
+"""evaluate_batch contract tests and the `mjxgrip run` workflow on the smoke task (CPU, C)."""
 
 from __future__ import annotations
 
@@ -81,7 +81,9 @@ def test_evaluate_batch_deterministic_and_common_random_numbers(task, evaluate):
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     # two identical designs in one batch see the same draws: identical metrics
-    np.testing.assert_array_equal(np.asarray(a.compensation_rate)[0], np.asarray(a.compensation_rate)[1])
+    np.testing.assert_array_equal(
+        np.asarray(a.compensation_rate)[0], np.asarray(a.compensation_rate)[1]
+    )
 
 
 def test_evaluate_batch_under_vmap_and_scan(task):
@@ -145,9 +147,19 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     assert rep["decision"]["optimized"] is True
     opt = json.loads((tmp_path / "optimization.json").read_text())
     assert opt["best"]["fitness"] < opt["initial"]["fitness"]
-    assert rep["final"]["metrics"]["compensation_rate"] > rep["initial"]["metrics"]["compensation_rate"]
-    for f in ("report.json", "summary.txt", "finger_optimized.stl", "fig1_overlay.png",
-              "fig3_quantization.png", "convergence.png", "checkpoint.npz"):
+    assert (
+        rep["final"]["metrics"]["compensation_rate"]
+        > rep["initial"]["metrics"]["compensation_rate"]
+    )
+    for f in (
+        "report.json",
+        "summary.txt",
+        "finger_optimized.stl",
+        "fig1_overlay.png",
+        "fig3_quantization.png",
+        "convergence.png",
+        "checkpoint.npz",
+    ):
         assert (tmp_path / f).stat().st_size > 0, f
     assert "can compensate: NO" in (tmp_path / "summary.txt").read_text()
     # resume of a finished run re-evaluates nothing and reports the same result

@@ -21,7 +21,7 @@ def test_builtin_default_task_and_presets():
 def test_file_and_dotted_overrides(tmp_path):
     f = tmp_path / "task.toml"
     f.write_text('[finger]\ncut = "flat"\nforce_n = 15\n[perturb]\ntheta_deg = [-6, 6, 5]\n')
-    t = config.load_task(f, ["finger.force_n=12.5", "sim.cone=\"pyramidal\""])
+    t = config.load_task(f, ["finger.force_n=12.5", 'sim.cone="pyramidal"'])
     assert t.finger.cut == "flat" and t.finger.force_n == 12.5
     assert t.perturb.theta_deg == (-6.0, 6.0, 5)
     assert t.sim.cone == "pyramidal"
@@ -35,7 +35,10 @@ def test_file_and_dotted_overrides(tmp_path):
         ("[finger]\nbogus = 1\n", "unknown key finger.bogus"),
         ("[nosuch]\na = 1\n", r"unknown section \[nosuch\]"),
         ("[finger]\nforce_n = 'strong'\n", "finger.force_n"),
-        ("[sim]\ntimestep_s = 0.5\n", r"sim.timestep_s = 0.5 is out of range: allowed \[0.0001, 0.01\]"),
+        (
+            "[sim]\ntimestep_s = 0.5\n",
+            r"sim.timestep_s = 0.5 is out of range: allowed \[0.0001, 0.01\]",
+        ),
         ("[finger]\ncut = 'round'\n", "finger.cut"),
         ("[perturb]\ny_mm = [3, -3, 5]\n", "perturb.y_mm"),
         ("[align]\ntarget_rate = 1.5\n", "align.target_rate"),
@@ -58,12 +61,21 @@ def test_bad_overrides_and_missing_file(tmp_path):
     with pytest.raises(config.ConfigError, match="unknown key finger.forse_n"):
         config.load_task(None, ["finger.forse_n=3"])
     with pytest.raises(config.ConfigError, match="part.path"):
-        config.load_task(None, ["part.kind=\"mesh\""])
+        config.load_task(None, ['part.kind="mesh"'])
 
 
 def test_missing_part_file_is_a_clear_error(tmp_path, capsys):
-    rc = cli.main(["align", "--set", "part.kind=\"mesh\"", "--set",
-                   f"part.path=\"{tmp_path / 'nope.stl'}\"", "--out", str(tmp_path / "o")])
+    rc = cli.main(
+        [
+            "align",
+            "--set",
+            'part.kind="mesh"',
+            "--set",
+            f'part.path="{tmp_path / "nope.stl"}"',
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
     assert rc == 2
     err = capsys.readouterr().err
     assert "part.path" in err and "nope.stl" in err

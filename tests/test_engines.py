@@ -112,8 +112,13 @@ def test_engines_agree_on_aligned_flags_over_a_grid():
     om = grasp.classify(sc, task, m, params.stroke, nominal=centre)
     oc = grasp.classify(sc, task, c, np.asarray(params.stroke), nominal=centre)
     agree = (np.asarray(om.aligned) == np.asarray(oc.aligned)).mean(-1)
-    print("aligned-flag agreement per design:", agree, "aligned rate mjx/c:",
-          np.asarray(om.aligned).mean(-1), np.asarray(oc.aligned).mean(-1))
+    print(
+        "aligned-flag agreement per design:",
+        agree,
+        "aligned rate mjx/c:",
+        np.asarray(om.aligned).mean(-1),
+        np.asarray(oc.aligned).mean(-1),
+    )
     assert perts.shape[0] >= 200
     assert np.all(agree >= 0.95)
     # and the physics is non-trivial: the V aligns much more than the flat finger

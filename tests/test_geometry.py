@@ -372,8 +372,11 @@ def test_spec_round_trip():
     assert p.length.dtype == jnp.float32 and p.length.shape == ()
     assert float(p.chfangle) == pytest.approx(math.radians(spec.chfangle_deg))
     back = p.to_spec_dict(cut="trapezoid")
-    for key, value in dataclasses.asdict(spec).items():
-        assert back[key] == value, key  # exact: float32 noise is rounded away
+    spec_dict = dataclasses.asdict(spec)
+    assert set(back) <= set(spec_dict)
+    assert len(back) == len(G.FINGER_FIELDS) + 1  # every parameter, plus "cut"
+    for key, value in back.items():
+        assert spec_dict[key] == value, key  # exact: float32 noise is rounded away
     batch = jax.tree.map(lambda x: jnp.stack([x, 2 * x]), p)
     assert batch.to_spec_dict()["length_mm"] == [40.0, 80.0]
 

@@ -58,7 +58,9 @@ def v_and_flat(sc, task):
         (0, 3e-3, 20 * DEG),  # both ends far outside the groove's capture range
     ]
     params = _stack(_params(task), _params(task, cut="flat"))
-    flat_sc = scene.build_scene(dataclasses.replace(task, finger=dataclasses.replace(task.finger, cut="flat")))
+    flat_sc = scene.build_scene(
+        dataclasses.replace(task, finger=dataclasses.replace(task.finger, cut="flat"))
+    )
     out_v, _ = _run(sc, task, jax.tree_util.tree_map(lambda x: x[:1], params), perts)
     out_f, _ = _run(flat_sc, task, jax.tree_util.tree_map(lambda x: x[1:], params), perts)
     return out_v, out_f

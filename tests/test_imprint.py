@@ -143,7 +143,8 @@ def test_finger_frames_seat_the_part(nominal_pair, part, side):
     in_part.apply_transform(np.asarray(finger.report["finger_to_part"]))
     # the seated part does not overlap the finger, and touches it over the imprint
     overlap = trimesh.boolean.intersection([in_part, part], engine="manifold")
-    overlap_volume = overlap.volume if len(overlap.faces) else 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):  # an empty/degenerate overlap mesh
+        overlap_volume = float(overlap.volume) if len(overlap.faces) else 0.0
     assert overlap_volume < 1e-3 * finger.report["removed_volume_m3"]
     lo, hi = part.bounds
     p = NOMINAL.press_depth_m
