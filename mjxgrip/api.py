@@ -183,10 +183,16 @@ def _vision_state(vtask: TaskSpec) -> tuple[Any, Any]:
     return table, model
 
 
-@functools.lru_cache(maxsize=8)
 def task_context(task: TaskSpec) -> TaskContext:
     """Build (once per task) the scene, MJX model, perturbation grid, vision table and runtime
-    model."""
+    model. Safe to call inside a jit trace (the first `evaluate_batch` of a task usually is):
+    the host-side preparation then runs eagerly, not staged into the caller's graph."""
+    with jax.ensure_compile_time_eval():
+        return _task_context(task)
+
+
+@functools.lru_cache(maxsize=8)
+def _task_context(task: TaskSpec) -> TaskContext:
     grasp.check_grid_centred(task.perturb)
     engine = resolve_engine(task)
     sc = scene_lib.build_scene(task)

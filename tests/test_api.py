@@ -74,6 +74,15 @@ def test_evaluate_batch_shapes_finite_and_one_trace(task, ctx, evaluate, traced)
     assert np.all((np.asarray(m.compensation_rate) >= 0) & (np.asarray(m.compensation_rate) <= 1))
 
 
+def test_first_evaluation_of_a_task_inside_jit(task, ctx):
+    """The per-task preparation may first happen while tracing (as in the README example)."""
+    t = dataclasses.replace(task, align=dataclasses.replace(task.align, tol_x_mm=0.6))
+    m = jax.jit(lambda k, d: api.evaluate_batch(k, d, task=t))(
+        jax.random.key(0), api.initial_design(t)
+    )
+    assert np.isfinite(np.asarray(m.objective)).all()
+
+
 def test_evaluate_batch_deterministic_and_common_random_numbers(task, evaluate):
     d = _designs(task, [4.5, 4.5], [5.0, 5.0])
     a = evaluate(jax.random.key(7), d)
