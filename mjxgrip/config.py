@@ -613,31 +613,34 @@ def builtin_config(name: str) -> Path:
     return Path(str(path))
 
 
+def _read_overrides(task: TaskSpec, p: Path) -> TaskSpec:
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: invalid TOML: {e}") from e
+    return apply_overrides(task, data)
+
+
 def load_task(path: str | Path | None = None, overrides: Sequence[str] = ()) -> TaskSpec:
-    """Load a task: defaults, then the TOML file at `path` (overrides only), then `overrides`.
+    """Load a task: the built-in default task (the code defaults plus `configs/default.toml`),
+    then the TOML file at `path` (overrides only), then `overrides`.
 
     Args:
-      path: a TOML file, or the name of a built-in preset, or None for the built-in default
-        task (`configs/default.toml` on top of the code defaults).
+      path: a TOML file of overrides, the name of a built-in preset (smoke, quick, cpu,
+        cluster), or None for the built-in default task.
       overrides: `section.key=value` strings applied last.
 
     Raises:
       ConfigError: missing file, bad TOML, unknown section/key, or a value out of range.
     """
-    task = TaskSpec()
-    if path is None:  # the built-in default task: the code defaults + configs/default.toml
-        path = builtin_config("default")
+    task = _read_overrides(TaskSpec(), builtin_config("default"))
     if path is not None:
         p = Path(path)
         if not p.exists() and p.suffix == "" and "/" not in str(path):
             p = builtin_config(str(path))
         if not p.is_file():
             raise ConfigError(f"config file not found: {str(path)!r}")
-        try:
-            data = tomllib.loads(p.read_text())
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{p}: invalid TOML: {e}") from e
-        task = apply_overrides(task, data)
+        task = _read_overrides(task, p)
     if overrides:
         task = apply_overrides(task, parse_dotted(overrides))
     return task
