@@ -430,7 +430,7 @@ def _plot_outcome_map(path: Path, aligned, status, grid_shape, spec, box, title:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    xs, ys, ts = grasp._grid_axes(spec)
+    xs, ys, ts = grasp.grid_axes(spec)
     a = np.asarray(aligned, float).reshape(grid_shape)
     st = np.asarray(status).reshape(grid_shape)
     frac = a.mean(axis=1)  # over y: (nx, nt)

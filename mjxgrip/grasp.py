@@ -36,6 +36,7 @@ __all__ = [
     "Snapshots",
     "Outcomes",
     "AlignMetrics",
+    "grid_axes",
     "grid_perturbations",
     "sample_perturbations",
     "control_schedule",
@@ -94,7 +95,8 @@ class AlignMetrics(NamedTuple):
 # Perturbations
 
 
-def _grid_axes(spec: PerturbSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def grid_axes(spec: PerturbSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The grid's axes: dx (m), dy (m) and dtheta (rad) values, each ascending."""
     ax = lambda lo, hi, n, s: np.linspace(lo, hi, int(n)) * s  # noqa: E731
     return (
         ax(*spec.x_mm, 1e-3),
@@ -110,7 +112,7 @@ def grid_perturbations(spec: PerturbSpec) -> tuple[np.ndarray, tuple[int, int, i
       (perturbations (nx*ny*nt, 3) float32 [dx_m, dy_m, dtheta_rad] in C order over (x, y, theta),
       grid shape (nx, ny, nt)).
     """
-    xs, ys, ts = _grid_axes(spec)
+    xs, ys, ts = grid_axes(spec)
     grid = np.stack(np.meshgrid(xs, ys, ts, indexing="ij"), axis=-1).reshape(-1, 3)
     return grid.astype(np.float32), (len(xs), len(ys), len(ts))
 
@@ -480,7 +482,7 @@ def capability_box(aligned_grid: jax.Array, spec: PerturbSpec) -> jax.Array:
     Returns:
       (..., 3) half-widths [dx_m, dy_m, dtheta_rad].
     """
-    xs, ys, ts = _grid_axes(spec)
+    xs, ys, ts = grid_axes(spec)
     g = jnp.asarray(aligned_grid)
     shape = g.shape[-3:]
     bad = (~g).astype(jnp.int32)

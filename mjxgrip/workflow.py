@@ -164,7 +164,7 @@ def _fig1(path: Path, task: TaskSpec, design: api.Design, title: str) -> dict:
     out = _grid_outcomes(task, design, vis)
     g = ctx.grid.shape[0]
     shape = ctx.grid_shape
-    xs, ys, ts = grasp._grid_axes(task.perturb)
+    xs, ys, ts = grasp.grid_axes(task.perturb)
     al = out.aligned[:g].reshape(shape)[shape[0] // 2]  # (ny, nt) at dx = 0
     fig, ax = plt.subplots(figsize=(7, 5))
     dy = (ys[1] - ys[0]) * 1e3 / 2 if len(ys) > 1 else 0.5
