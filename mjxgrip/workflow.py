@@ -379,6 +379,12 @@ def run(
         )
     else:
         lines.append("the initial design already compensates: no optimization needed")
+    n_comp = task.align.num_compensation_grasps
+    lines.append(
+        f"compensation rates are measured on {n_comp} grasps drawn from the vision errors "
+        f"(one grasp = {1 / n_comp:.2%}); the initial and final designs are re-evaluated on "
+        "generation 0's draw, so a design selected on a near-target draw can land just below it"
+    )
     if budget_msg:
         lines.append(budget_msg)
     wall = time.perf_counter() - t_start
