@@ -320,17 +320,23 @@ def _fit(tool_f: trimesh.Trimesh, blank: trimesh.Trimesh, length, width, depth, 
     return inside, walls
 
 
+def _stage_cause(spec, stage: str, nominal: str) -> str:
+    """What made a wall too thin, for the construction stage that found it."""
+    if stage == "nominal":
+        return nominal
+    if stage == "clearance":
+        return f"imprint.clearance_m = {spec.clearance_m:.6g} m is too large: the dilated part"
+    return (
+        f"the sweep (imprint.sweep_theta_rad = {spec.sweep_theta_rad:.6g}, "
+        f"imprint.sweep_z_m = {spec.sweep_z_m:.6g}) cuts the blank through: the swept part"
+    )
+
+
 def _wall_error(walls, spec, stage: str, width, depth, length) -> str | None:
     need = spec.min_wall_m - _EPS_M
     if walls["side"] < need:
         span = depth - 2 * walls["side"]
-        what = {
-            "nominal": f"depth = {depth:.6g} m is too small: the part's end",
-            "clearance": f"imprint.clearance_m = {spec.clearance_m:.6g} m is too large: the "
-            "dilated part",
-            "sweep": f"the sweep (imprint.sweep_theta_rad = {spec.sweep_theta_rad:.6g}, "
-            f"imprint.sweep_z_m = {spec.sweep_z_m:.6g}) cuts the blank through: the swept part",
-        }[stage]
+        what = _stage_cause(spec, stage, f"depth = {depth:.6g} m is too small: the part's end")
         return (
             f"{what} spans {span * 1e3:.3f} mm laterally inside the blank, which needs depth >= "
             f"{(span + 2 * spec.min_wall_m) * 1e3:.3f} mm (walls of min_wall_m = "
@@ -338,13 +344,11 @@ def _wall_error(walls, spec, stage: str, width, depth, length) -> str | None:
         )
     if walls["back"] < need:
         reach = width - walls["back"]
-        what = {
-            "nominal": f"imprint.press_depth_m = {spec.press_depth_m:.6g} m is too large: the part",
-            "clearance": f"imprint.clearance_m = {spec.clearance_m:.6g} m is too large: the "
-            "dilated part",
-            "sweep": f"the sweep (imprint.sweep_theta_rad = {spec.sweep_theta_rad:.6g}, "
-            f"imprint.sweep_z_m = {spec.sweep_z_m:.6g}) cuts the blank through: the swept part",
-        }[stage]
+        what = _stage_cause(
+            spec,
+            stage,
+            f"imprint.press_depth_m = {spec.press_depth_m:.6g} m is too large: the part",
+        )
         return (
             f"{what} reaches {reach * 1e3:.3f} mm into the blank of width {width * 1e3:.3f} mm, "
             f"leaving less than min_wall_m = {spec.min_wall_m * 1e3:.3g} mm to the back face"
