@@ -180,6 +180,10 @@ class SimSpec:
     hold_s: float = 0.2
     lift_mm: float = 30.0
     close_speed_mm_s: float = 100.0  # jaw closing speed (motor force against joint damping)
+    hand_mass_kg: float = 0.3  # the lifted hand (gravity-compensated by the lift servo)
+    finger_mass_kg: float = 0.05  # each finger body (its geoms carry no mass)
+    # contact time constant (damping ratio 1); >= 2 time steps for a stable integration
+    contact_timeconst_s: float = 0.004
     tip_clearance_mm: float = 1.0  # finger tip height above the table while grasping
 
     def __post_init__(self):
@@ -194,6 +198,11 @@ class SimSpec:
             _check_range("sim", name, getattr(self, name), 0.0, 10.0)
         _check_range("sim", "lift_mm", self.lift_mm, 1.0, 500.0)
         _check_range("sim", "close_speed_mm_s", self.close_speed_mm_s, 1.0, 2000.0)
+        _check_range("sim", "hand_mass_kg", self.hand_mass_kg, 1e-3, 100.0)
+        _check_range("sim", "finger_mass_kg", self.finger_mass_kg, 1e-4, 10.0)
+        _check_range(
+            "sim", "contact_timeconst_s", self.contact_timeconst_s, 2 * self.timestep_s, 1.0
+        )
         _check_range("sim", "tip_clearance_mm", self.tip_clearance_mm, 0.0, 50.0)
 
 

@@ -54,17 +54,15 @@ __all__ = [
 ]
 
 FINGER_SIDES = ("left", "right")
-HAND_MASS_KG = 0.3
-FINGER_MASS_KG = 0.05
 APPROACH_HEIGHT_M = 0.010  # the hand starts this far above its grasp height
 # Motor command while closing: far above any force limit, so each motor saturates at exactly its
 # per-design `actuator_forcerange` (= the finger's `force`), also when that is 0.
 MOTOR_SATURATE = 1e4
-# Contact softness: a time constant of 2 time steps (the stiffest MuJoCo integrates stably) keeps
+# Contact softness (the time constant is SimSpec.contact_timeconst_s, damping ratio 1): a time
+# constant of 2 time steps (the stiffest MuJoCo integrates stably) keeps
 # finger<->part penetration near 0.2 mm at 20 N on the ~20 g default part (checked in tests).
 # A higher impedance (dmax 0.99+) or impratio > 2 made the Newton solver diverge on this light
 # part (measured: 5 of 36 perturbed grasps blew up), so both stay moderate; see SimSpec.
-SOLREF = (0.004, 1.0)
 SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
 LIFT_KP = 4000.0  # N/m
 LIFT_KV = 150.0  # N s/m
@@ -193,7 +191,7 @@ def build_mjcf(
         return f"""
       <body name="finger_{side}" pos="{sign * opening / 2:.9g} 0 {length:.9g}"
             quat="{_fmt(_finger_quat(side))}">
-        <inertial pos="{length / 2:.9g} 0 -0.005" mass="{FINGER_MASS_KG}"
+        <inertial pos="{length / 2:.9g} 0 -0.005" mass="{sim.finger_mass_kg}"
                   diaginertia="2e-5 2e-5 2e-5"/>
         <joint name="{side}_slide" type="slide" axis="0 0 1" limited="true"
                range="0 {float(params.stroke) / 2:.9g}" damping="{damping:.9g}"/>
@@ -204,7 +202,7 @@ def build_mjcf(
     grasp_z = sim.tip_clearance_mm * 1e-3
     fmax = max(float(params.force), 1e-6)
     damping = float(params.force) / (sim.close_speed_mm_s * 1e-3)
-    gravcomp = (HAND_MASS_KG + 2 * FINGER_MASS_KG) * 9.81
+    gravcomp = (sim.hand_mass_kg + 2 * sim.finger_mass_kg) * 9.81
     bodies = [finger_body(side) for side in FINGER_SIDES]  # before the assets are joined
     return f"""
 <mujoco model="mjxgrip">
@@ -215,7 +213,7 @@ def build_mjcf(
     <flag eulerdamp="enable"/>
   </option>
   <default>
-    <geom solref="{_fmt(SOLREF)}" solimp="{_fmt(SOLIMP)}" condim="3"/>
+    <geom solref="{sim.contact_timeconst_s:.9g} 1" solimp="{_fmt(SOLIMP)}" condim="3"/>
   </default>
   <asset>
     {"".join(assets)}
@@ -228,7 +226,7 @@ def build_mjcf(
       {"".join(part_geoms)}
     </body>
     <body name="hand" pos="0 0 {grasp_z:.9g}">
-      <inertial pos="0 0 0.05" mass="{HAND_MASS_KG}" diaginertia="1e-3 1e-3 1e-3"/>
+      <inertial pos="0 0 0.05" mass="{sim.hand_mass_kg}" diaginertia="1e-3 1e-3 1e-3"/>
       <joint name="lift" type="slide" axis="0 0 1" range="-0.05 0.6"/>
       {bodies[0]}
       {bodies[1]}
