@@ -47,6 +47,19 @@ def _setup(size: str):
     return spec, key, state, spec_dict
 
 
+def _record(name: str, size: str, spec, spec_dict: dict, timing: dict, best: float) -> dict:
+    return record(
+        name,
+        size=size,
+        spec=spec_dict,
+        **timing,
+        generations_per_s=spec.num_generations / timing["run_s_median"],
+        evals_per_s=spec.num_generations * spec.population / timing["run_s_median"],
+        best_fitness=best,
+        nan_count=int(np.isnan(best)),
+    )
+
+
 def bench_step_loop(size: str) -> list[dict]:
     spec, key, state0, spec_dict = _setup(size)
     step = jax.jit(functools.partial(mo.generation_step, objective=_toy, spec=spec))
@@ -66,18 +79,7 @@ def bench_step_loop(size: str) -> list[dict]:
     timing = time_fn(run, repeats=5, warmup=1)
     timing["compile_s"] = compile_s  # the first `run` included only cached dispatches
     best = float(out["state"].best_fitness)
-    return [
-        record(
-            "optimize_step_loop",
-            size=size,
-            spec=spec_dict,
-            **timing,
-            generations_per_s=spec.num_generations / timing["run_s_median"],
-            evals_per_s=spec.num_generations * spec.population / timing["run_s_median"],
-            best_fitness=best,
-            nan_count=int(np.isnan(best)),
-        )
-    ]
+    return [_record("optimize_step_loop", size, spec, spec_dict, timing, best)]
 
 
 def bench_scan(size: str) -> list[dict]:
@@ -91,18 +93,7 @@ def bench_scan(size: str) -> list[dict]:
     best_fn = jax.jit(lambda k, s: run_scan(k, s)[0].best_fitness)
     timing = time_fn(lambda: best_fn(key, state0).block_until_ready(), repeats=5, warmup=1)
     best = float(best_fn(key, state0))
-    return [
-        record(
-            "optimize_scan",
-            size=size,
-            spec=spec_dict,
-            **timing,
-            generations_per_s=spec.num_generations / timing["run_s_median"],
-            evals_per_s=spec.num_generations * spec.population / timing["run_s_median"],
-            best_fitness=best,
-            nan_count=int(np.isnan(best)),
-        )
-    ]
+    return [_record("optimize_scan", size, spec, spec_dict, timing, best)]
 
 
 BENCHMARKS = {"optimize_step_loop": bench_step_loop, "optimize_scan": bench_scan}
