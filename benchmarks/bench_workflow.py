@@ -1,7 +1,10 @@
-"""The default task's joint optimization: task preparation, compile, seconds per CMA-ES
-generation (32 designs x 1024 grasps + vision), and the projected wall time of 30 generations.
+"""The default task's joint optimization, end to end: `workflow.run` (what `mjxgrip run default`
+does) timed from the task's preparation to the written report, with each generation's seconds
+(32 designs x 1024 grasps + vision at "full") printed as it finishes.
 
-Env: MJXGRIP_BENCH_GENERATIONS (default 3 at "full") generations actually run.
+Env: MJXGRIP_BENCH_GENERATIONS: generations to run (default: the task's 30 at "full"; fewer
+gives a projection to the task's count). MJXGRIP_BENCH_SET: `section.key=value` overrides
+separated by ";" (e.g. "engine.impl=jax").
 """
 
 from __future__ import annotations
@@ -21,15 +24,20 @@ from mjxgrip import api, config, workflow
 SIZES = {
     "tiny": {"preset": "smoke", "generations": 1},
     "small": {"preset": "quick", "generations": 2},
-    "full": {"preset": None, "generations": 3},
+    "full": {"preset": None, "generations": None},
 }
+
+
+def _task(size: str) -> config.TaskSpec:
+    sets = [x.strip() for x in os.environ.get("MJXGRIP_BENCH_SET", "").split(";") if x.strip()]
+    return config.load_task(SIZES[size]["preset"], sets)
 
 
 def bench_context(size: str) -> list[dict]:
     """Task preparation stages of the default task: scene, vision table, runtime model."""
     from mjxgrip import scene, vision
 
-    task = config.load_task(SIZES[size]["preset"])
+    task = _task(size)
     t0 = time.perf_counter()
     scene.build_scene(task)
     t1 = time.perf_counter()
@@ -52,40 +60,69 @@ def bench_context(size: str) -> list[dict]:
 
 
 def bench_workflow(size: str) -> list[dict]:
-    cfg = SIZES[size]
-    gens = int(os.environ.get("MJXGRIP_BENCH_GENERATIONS", cfg["generations"]))
-    task = config.load_task(cfg["preset"])
+    task = _task(size)
     full_gens = task.optimize.num_generations
+    gens = int(
+        os.environ.get("MJXGRIP_BENCH_GENERATIONS") or SIZES[size]["generations"] or full_gens
+    )
     task = dataclasses.replace(
         task, optimize=dataclasses.replace(task.optimize, num_generations=gens)
     )
     t0 = time.perf_counter()
+    last = [t0]
+
+    def on_generation(gen, rec):
+        now = time.perf_counter()
+        what = "s since the start" if gen == 0 else "s"
+        print(
+            f"  generation {gen + 1}/{gens}: {now - last[0]:.2f} {what} (at {now - t0:.1f} s), "
+            f"best {float(rec.best_fitness):.4g}",
+            flush=True,
+        )
+        last[0] = now
+
     with tempfile.TemporaryDirectory() as tmp:
-        rep = workflow.run(task, Path(tmp), progress=False, preset_given=True, optimize_always=True)
+        rep = workflow.run(
+            task,
+            Path(tmp),
+            progress=False,
+            preset_given=True,
+            optimize_always=True,
+            on_generation=on_generation,
+        )
         opt = json.loads((Path(tmp) / "optimization.json").read_text())
     wall = time.perf_counter() - t0
     per_gen = opt["timing"]["generation_s_this_session"]
     steady = per_gen[1:] or per_gen
     per_gen_s = sum(steady) / max(len(steady), 1) if steady else float("nan")
-    prep = rep["timing_s"]["task_preparation"]
+    timing = rep["timing_s"]
     first = per_gen[0] if per_gen else float("nan")
-    projected = prep + first + (full_gens - 1) * per_gen_s
+    # before the first generation: preparation, the initial evaluation and its compile
+    before = timing["optimization"] - sum(per_gen)
+    after = timing["final_evaluation"] + timing["figures_and_report"]
+    projected = timing["task_preparation"] + before + first + (full_gens - 1) * per_gen_s + after
     return [
         record(
             "workflow_default",
-            engine=api.resolve_engine(task),
+            engine=api.engine_label(task),
+            overrides=os.environ.get("MJXGRIP_BENCH_SET", ""),
             generations_run=gens,
             population=workflow.population(task),
             grasps_per_design=workflow.num_grasps(task),
-            task_preparation_s=prep,
+            rollouts=gens * workflow.population(task) * workflow.num_grasps(task),
+            task_preparation_s=timing["task_preparation"],
+            initial_evaluation_s=before,
             first_generation_s=first,
             generation_s=per_gen_s,
+            final_evaluation_s=timing["final_evaluation"],
+            figures_and_report_s=timing["figures_and_report"],
             wall_s=wall,
             projected_s_for_generations=full_gens,
-            projected_wall_s=projected,
+            projected_wall_s=projected if gens != full_gens else wall,
             initial_compensation=rep["initial"]["metrics"]["compensation_rate"],
             final_compensation=rep["final"]["metrics"]["compensation_rate"],
             final_theta_step_deg=rep["final"]["design"]["theta_step_deg"],
+            decision=rep["decision"],
         )
     ]
 

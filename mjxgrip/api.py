@@ -11,7 +11,8 @@ one compile per task. It combines
 - manufacturability: finger stress and volume indices and the sanity flag;
 - the joint objective (`mjxgrip.optimize.joint_objective`).
 
-Engines: with `engine = "mjx"` (the default on a GPU) rollouts run in-graph. With `engine = "c"`
+Engines: with `engine = "mjx"` (the default on a GPU) rollouts run in-graph, in MuJoCo Warp where
+warp-lang is installed (`engine.impl = "auto"`) or in MJX's JAX implementation. With `engine = "c"`
 (the default on CPU, where MJX is 50-100x slower than C MuJoCo) they run in C MuJoCo on all cores
 through `jax.pure_callback`: still callable under jit/vmap/scan, but the rollouts leave the graph.
 
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib.util
 import json
 import logging
 import math
@@ -36,7 +38,7 @@ import numpy as np
 
 from mjxgrip import geometry, grasp, optimize
 from mjxgrip import scene as scene_lib
-from mjxgrip.config import OptimizeSpec, TaskSpec, task_to_dict
+from mjxgrip.config import ConfigError, OptimizeSpec, TaskSpec, task_to_dict
 
 log = logging.getLogger("mjxgrip")
 
@@ -47,6 +49,8 @@ __all__ = [
     "TaskContext",
     "task_context",
     "resolve_engine",
+    "resolve_impl",
+    "engine_label",
     "initial_design",
     "check_design",
     "evaluate_batch",
@@ -94,6 +98,7 @@ class TaskContext:
 
     task: TaskSpec
     engine: str
+    impl: str  # MJX implementation ("jax" or "warp"); unused by the C engine
     scene: scene_lib.Scene
     mjx_model: Any
     grid: np.ndarray  # (G, 3) perturbation grid
@@ -115,6 +120,40 @@ def resolve_engine(task: TaskSpec) -> str:
     if task.engine.engine != "auto":
         return task.engine.engine
     return "mjx" if jax.default_backend() in ("gpu", "cuda", "rocm", "tpu") else "c"
+
+
+def _has_warp() -> bool:
+    return importlib.util.find_spec("warp") is not None
+
+
+def resolve_impl(task: TaskSpec) -> str:
+    """The MJX implementation: the configured one, or for "auto" Warp on a GPU with warp-lang
+    installed and JAX otherwise.
+
+    Raises:
+      ConfigError: engine.impl = "warp" without warp-lang or without a CUDA GPU.
+    """
+    impl = task.engine.impl
+    gpu = jax.default_backend() in ("gpu", "cuda")
+    if impl == "auto":
+        return "warp" if gpu and _has_warp() else "jax"
+    if impl == "warp" and resolve_engine(task) == "mjx":
+        if not _has_warp():
+            raise ConfigError(
+                'engine.impl = "warp" needs warp-lang: pip install "mjxgrip[warp]" '
+                '(or choose engine.impl = "jax" or "auto")'
+            )
+        if not gpu:
+            raise ConfigError(
+                f'engine.impl = "warp" needs a CUDA GPU; JAX runs on {jax.default_backend()!r} '
+                '(choose engine.impl = "jax" or "auto")'
+            )
+    return impl
+
+
+def engine_label(task: TaskSpec) -> str:
+    """What runs the rollouts, for reports: "mjx-warp", "mjx-jax" or "c-mujoco"."""
+    return f"mjx-{resolve_impl(task)}" if resolve_engine(task) == "mjx" else "c-mujoco"
 
 
 def _runtime_model(task: TaskSpec):
@@ -194,13 +233,13 @@ def task_context(task: TaskSpec) -> TaskContext:
 @functools.lru_cache(maxsize=8)
 def _task_context(task: TaskSpec) -> TaskContext:
     grasp.check_grid_centred(task.perturb)
-    engine = resolve_engine(task)
+    engine, impl = resolve_engine(task), resolve_impl(task)
     sc = scene_lib.build_scene(task)
     mx = None
     if engine == "mjx":
         from mujoco import mjx
 
-        mx = mjx.put_model(sc.model, impl=task.engine.impl)
+        mx = mjx.put_model(sc.model, impl=impl)
     grid, shape = grasp.grid_perturbations(task.perturb)
     centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
     table, runtime_model = _vision_state(_vision_key(task))
@@ -209,6 +248,7 @@ def _task_context(task: TaskSpec) -> TaskContext:
     return TaskContext(
         task=task,
         engine=engine,
+        impl=impl,
         scene=sc,
         mjx_model=mx,
         grid=grid,
@@ -281,9 +321,7 @@ def _rollouts(ctx: TaskContext, finger: geometry.FingerParams, perts: jax.Array)
     task, sc = ctx.task, ctx.scene
     if ctx.engine == "mjx":
         bm, axes = scene_lib.apply_designs_mjx(ctx.mjx_model, sc, finger)
-        data = grasp.make_template_data(
-            ctx.mjx_model, task.engine.impl, perts.shape[0] * perts.shape[1]
-        )
+        data = grasp.make_template_data(sc.model, ctx.impl, perts.shape[0] * perts.shape[1])
         return grasp.simulate_mjx(bm, axes, sc, task, perts, data=data)
 
     d, p = perts.shape[0], perts.shape[1]
@@ -519,7 +557,9 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
     centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
     batch = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], params)
     t0 = time.perf_counter()
-    bar = tqdm(total=len(perts), desc=f"grasps ({engine})", unit="grasp", disable=not progress)
+    bar = tqdm(
+        total=len(perts), desc=f"grasps ({engine_label(task)})", unit="grasp", disable=not progress
+    )
     if engine == "c":
         snaps = grasp.simulate_c(
             sc,
@@ -533,10 +573,11 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
     else:
         from mujoco import mjx
 
-        mx = mjx.put_model(sc.model, impl=task.engine.impl)
+        impl = resolve_impl(task)
+        mx = mjx.put_model(sc.model, impl=impl)
         bm, axes = scene_lib.apply_designs_mjx(mx, sc, jax.tree_util.tree_map(jnp.asarray, batch))
         chunk = 8192
-        d0 = grasp.make_template_data(sc.model, task.engine.impl, min(chunk, len(perts)))
+        d0 = grasp.make_template_data(sc.model, impl, min(chunk, len(perts)))
         fn = jax.jit(lambda m, p: grasp.simulate_mjx(m, axes, sc, task, p, data=d0))
         parts = []
         for s in range(0, len(perts), chunk):
@@ -559,6 +600,7 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
     blank = float(params.length * params.width * params.depth)
     metrics = {
         "engine": engine,
+        "engine_label": engine_label(task),
         "num_grasps": int(len(perts)),
         "simulation_s": sim_s,
         "success_rate": float(am.success_rate[0]),

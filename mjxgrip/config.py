@@ -274,12 +274,14 @@ class EngineSpec:
     """Which physics engine runs the rollouts."""
 
     engine: str = "auto"  # "auto": MJX on GPU, C MuJoCo (mujoco.rollout) otherwise
-    impl: str = "jax"  # MJX implementation: "jax" or "warp"
+    # MJX implementation: "warp" (MuJoCo Warp; `pip install mjxgrip[warp]`, CUDA GPUs), "jax", or
+    # "auto": Warp on a GPU where warp-lang is installed, JAX otherwise
+    impl: str = "auto"
     num_threads: int = 0  # C engine threads; 0 = all cores
 
     def __post_init__(self):
         _check_choice("engine", "engine", self.engine, ("auto", "mjx", "c"))
-        _check_choice("engine", "impl", self.impl, ("jax", "warp"))
+        _check_choice("engine", "impl", self.impl, ("auto", "jax", "warp"))
         _check_range("engine", "num_threads", self.num_threads, 0, 4096)
 
 

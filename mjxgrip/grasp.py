@@ -284,6 +284,7 @@ def simulate_mjx(
     perturbations: jax.Array,
     *,
     data: Any = None,
+    flat_worlds: bool | None = None,
 ) -> Snapshots:
     """MJX engine: pure function; vmapped over designs (model axis) x perturbations.
 
@@ -294,6 +295,9 @@ def simulate_mjx(
       task: the task (static: schedule and phases).
       perturbations: (P, 3) shared by all designs, or (D, P, 3).
       data: optional template mjx.Data (`make_template_data`; required for impl="warp").
+      flat_worlds: vmap once over D * P worlds with the design fields repeated per world
+        (`flatten_worlds`) instead of designs x perturbations; None picks what the model's
+        implementation needs (flat for MuJoCo Warp). Both give the same rollouts.
 
     Returns:
       Snapshots with leading shape (D, P), float32. Jit at the caller.
@@ -325,9 +329,61 @@ def simulate_mjx(
         q0 = initial_qpos(scene, p)
         return jax.vmap(one, in_axes=(None, 0))(m, q0)
 
+    if _is_warp(mx) if flat_worlds is None else flat_worlds:
+        # MuJoCo Warp flattens nested vmaps into one world axis and reads a batched model field
+        # of world w at index w % len(field): designs (D,) x perturbations (P,) would pair world
+        # d * P + p with design (d * P + p) % D. One vmap over flat worlds with the design
+        # fields repeated per world maps each world to its own design.
+        fm, flat_perts, shape = flatten_worlds(mx, in_axes, perts)
+        with jax.named_scope("rollout"):
+            snaps = jax.vmap(one, in_axes=(in_axes, 0))(fm, initial_qpos(scene, flat_perts))
+        return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), snaps)
+
     pert_axis = 0 if perts.ndim == 3 else None
     with jax.named_scope("rollout"):
         return jax.vmap(per_design, in_axes=(in_axes, pert_axis))(mx, perts)
+
+
+def _is_warp(mx: Any) -> bool:
+    impl = getattr(mx, "impl", None)
+    return getattr(impl, "value", impl) == "warp"
+
+
+def num_designs(mx: Any, in_axes: Any) -> int:
+    """The design batch size of a design-batched mjx.Model (`scene.apply_designs_mjx`)."""
+    sizes = set()
+    jax.tree_util.tree_map(
+        lambda ax, x: ax is None or sizes.add(x.shape[0]),
+        in_axes,
+        mx,
+        is_leaf=lambda a: a is None,
+    )
+    if len(sizes) != 1:
+        raise ValueError(f"the model's batched fields need one design count, got {sorted(sizes)}")
+    return sizes.pop()
+
+
+def flatten_worlds(mx: Any, in_axes: Any, perturbations: jax.Array) -> tuple[Any, jax.Array, tuple]:
+    """Designs (D,) x perturbations (D, P, 3) or (P, 3) as D * P flat worlds, design-major.
+
+    Returns:
+      (model, perts, (D, P)): world w = d * P + p has design d's batched fields (repeated along
+      axis 0, same in_axes) and perturbation perts[w] (D * P, 3).
+    """
+    d = num_designs(mx, in_axes)
+    perts = jnp.asarray(perturbations, jnp.float32)
+    if perts.ndim == 2:
+        perts = jnp.broadcast_to(perts, (d,) + perts.shape)
+    if perts.shape[0] != d:
+        raise ValueError(f"perturbations have {perts.shape[0]} designs, the model has {d}")
+    p = perts.shape[1]
+    fm = jax.tree_util.tree_map(
+        lambda ax, x: x if ax is None else jnp.repeat(x, p, axis=0),
+        in_axes,
+        mx,
+        is_leaf=lambda a: a is None,
+    )
+    return fm, perts.reshape(d * p, 3), (d, p)
 
 
 # ---------------------------------------------------------------------------------------------

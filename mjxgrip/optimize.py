@@ -833,9 +833,13 @@ def _plot_pareto(points: dict[str, np.ndarray]) -> bytes:
 
 
 @functools.lru_cache(maxsize=16)
-def _compiled(evaluate: Objective, spec: OptimizeSpec):
-    # One jitted step (and one jitted single evaluation) per (objective, spec): repeated or
-    # resumed runs in one process reuse the compiled code.
+def compiled(evaluate: Objective, spec: OptimizeSpec):
+    """(generation step, single evaluation), jitted once per (objective, spec): repeated or
+    resumed runs in one process, and callers re-evaluating a design, reuse the compiled code.
+
+    `step(key, state) -> (state, GenerationRecord)`; `evaluate_once(key, unit (B, n)) ->
+    (fitness (B,), aux)`.
+    """
     step = jax.jit(functools.partial(generation_step, objective=evaluate, spec=spec))
     return step, jax.jit(functools.partial(_call_objective, evaluate))
 
@@ -900,7 +904,7 @@ def run_workflow(
 
     key = jax.random.key(spec.seed)
     state = init_state(key, x0, spec=spec)
-    step, evaluate_once = _compiled(evaluate, spec)
+    step, evaluate_once = compiled(evaluate, spec)
     state_shape, record_shape = step.eval_shape(key, state)
 
     history: list[GenerationRecord] = []

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -278,6 +279,7 @@ def run(
     progress: bool = True,
     preset_given: bool = True,
     optimize_always: bool = False,
+    on_generation: Callable[[int, Any], None] | None = None,
 ) -> dict[str, Any]:
     """Run the workflow; returns the report dict (also written to out_dir/report.json).
 
@@ -289,6 +291,7 @@ def run(
       preset_given: False when the user gave no config: then a CPU-only machine runs the CPU
         budget (`configs/cpu.toml`) and says so.
       optimize_always: optimize even if the initial design already compensates.
+      on_generation: passed to `optimize.run_workflow` (called after each generation).
     """
     t_start = time.perf_counter()
     out = Path(out_dir)
@@ -299,7 +302,7 @@ def run(
     init = api.initial_design(task)
     api.check_design(init, task)
     print(
-        f"preparing the task (engine {api.resolve_engine(task)}: scene, vision table of "
+        f"preparing the task (engine {api.engine_label(task)}: scene, vision table of "
         f"{task.align.num_vision_scenes} scenes, runtime model)...",
         flush=True,
     )
@@ -319,12 +322,17 @@ def run(
         resume=resume,
         progress=progress,
         optimize_if_compensates=optimize_always,
+        on_generation=on_generation,
     )
+    t_opt = time.perf_counter()
     best = unit_to_design(jnp.asarray(res.best_unit)[None], task)
+    # Re-evaluate on generation 0's draw with the optimizer's own compiled single evaluation
+    # (no further compile); the initial design goes through the same unit-space round trip.
     eval_key = optimize.generation_keys(jax.random.key(task.optimize.seed), 0)[1]
-    evaluate = api.jitted_evaluate(task)
-    final_m = evaluate(eval_key, best)
-    init_m = evaluate(eval_key, init)
+    _, evaluate_unit = optimize.compiled(objective, task.optimize)
+    final_m = api.Metrics(**evaluate_unit(eval_key, jnp.asarray(res.best_unit)[None])[1])
+    init_m = api.Metrics(**evaluate_unit(eval_key, jnp.asarray(x0)[None])[1])
+    t_eval = time.perf_counter()
     target = task.align.target_rate
     init_d, final_d = _metrics_dict(init_m), _metrics_dict(final_m)
     init_design, final_design = _design_dict(init, task), _design_dict(best, task)
@@ -354,7 +362,7 @@ def run(
     lines = [
         "mjxgrip run: joint finger + vision design",
         f"task: part {task.part.kind}, finger cut {task.finger.cut}, target compensation "
-        f"{target:.1%}, engine {api.resolve_engine(task)}",
+        f"{target:.1%}, engine {api.engine_label(task)}",
         f"initial: step {init_design['theta_step_deg']:.2f} deg ({init_d['num_templates']:.0f} "
         f"templates, {init_d['runtime_ms']:.2f} ms), vision angle std "
         f"{init_d['vision_angle_std_deg']:.2f} deg, compensation {init_d['compensation_rate']:.1%}"
@@ -410,7 +418,14 @@ def run(
             "pareto_front": res.pareto,
         },
         "budget": budget_msg,
-        "timing_s": {"wall": wall, "task_preparation": prep_s},
+        "timing_s": {
+            "wall": wall,
+            "task_preparation": prep_s,
+            # initial evaluation, every generation and the compiles (run_workflow)
+            "optimization": t_opt - t0 - prep_s,
+            "final_evaluation": t_eval - t_opt,
+            "figures_and_report": time.perf_counter() - t_eval,
+        },
         "config": task_to_dict(task),
         "summary_text": summary,
     }

@@ -26,20 +26,24 @@ def short_task():
     return config.TaskSpec(sim=sim)
 
 
-@pytest.fixture(scope="module")
-def compiled(short_task):
+def _compile(task, **kwargs):
     from mujoco import mjx
 
-    sc = scene.build_scene(short_task)
+    sc = scene.build_scene(task)
     mx = mjx.put_model(sc.model)
     traces = []
 
     def run(params, perts):
         traces.append(1)  # runs once per trace
         bm, axes = scene.apply_designs_mjx(mx, sc, params)
-        return grasp.simulate_mjx(bm, axes, sc, short_task, perts)
+        return grasp.simulate_mjx(bm, axes, sc, task, perts, **kwargs)
 
     return sc, jax.jit(run), traces
+
+
+@pytest.fixture(scope="module")
+def compiled(short_task):
+    return _compile(short_task)
 
 
 def _designs(task, cutdepths_mm):
@@ -93,8 +97,71 @@ def test_mjx_matches_c_on_short_schedule(short_task, compiled):
     assert err[..., :2].max() < 0.3e-3 and err[..., 2].max() < 1 * DEG
 
 
+def test_flatten_worlds_pairs_each_world_with_its_design(short_task):
+    from mujoco import mjx
+
+    sc = scene.build_scene(short_task)
+    params = _designs(short_task, [4.5, 3.0, 0.0])
+    bm, axes = scene.apply_designs_mjx(mjx.put_model(sc.model), sc, params)
+    perts = jnp.arange(3 * 5 * 3, dtype=jnp.float32).reshape(3, 5, 3)
+    fm, flat, shape = grasp.flatten_worlds(bm, axes, perts)
+    assert shape == (3, 5) and flat.shape == (15, 3)
+    for w in range(15):
+        d, p = divmod(w, 5)
+        np.testing.assert_array_equal(np.asarray(fm.geom_size[w]), np.asarray(bm.geom_size[d]))
+        np.testing.assert_array_equal(np.asarray(flat[w]), np.asarray(perts[d, p]))
+    # shared perturbations (P, 3) repeat for every design
+    _, flat2, _ = grasp.flatten_worlds(bm, axes, perts[0])
+    np.testing.assert_array_equal(np.asarray(flat2[10:]), np.asarray(perts[0]))
+    with pytest.raises(ValueError, match="2 designs, the model has 3"):
+        grasp.flatten_worlds(bm, axes, perts[:2])
+
+
+def test_flat_world_rollouts_equal_designs_x_perturbations(short_task, compiled):
+    """The one-vmap flat layout (what MuJoCo Warp runs) simulates each world with its own
+    design: same rollouts as the nested designs x perturbations vmap."""
+    sc, fn, _ = compiled
+    _, flat_fn, _ = _compile(short_task, flat_worlds=True)
+    params = _designs(short_task, [4.5, 4.0, 0.0, 5.0])  # well-posed, as in the C comparison
+    nested, flat = fn(params, PERTS), flat_fn(params, PERTS)
+    for x, y in zip(nested, flat, strict=True):
+        assert np.asarray(y).shape == np.asarray(x).shape
+    # The two layouts order the float operations differently, and the part balanced on the flat
+    # finger (design 2) amplifies that: the same held rollouts and in-hand poses to 0.1 mm /
+    # 0.2 deg, not bit-equal states (a 20 ms hold cannot tell a slip from settling).
+    on, of = (grasp.classify(sc, short_task, s, params.stroke) for s in (nested, flat))
+    held = lambda o: np.isin(np.asarray(o.status), [grasp.Status.SUCCESS, grasp.Status.SLIPPED])  # noqa: E731
+    np.testing.assert_array_equal(held(of), held(on))
+    assert held(of).all()
+    err = np.abs(np.asarray(of.in_hand) - np.asarray(on.in_hand))
+    assert err[..., :2].max() < 0.1e-3 and err[..., 2].max() < 0.2 * DEG
+    # The designs really differ at the 2 mm lateral offset (deep groove centres, flat does not),
+    # so a world paired with the wrong design would show here.
+    y_flat = np.asarray(of.in_hand)[:, 1, 1]
+    assert abs(y_flat[0]) < 0.5e-3 and abs(y_flat[2]) > 1.5e-3
+
+
+def _warp_ready() -> bool:
+    import importlib.util
+
+    return jax.default_backend() == "gpu" and importlib.util.find_spec("warp") is not None
+
+
 @pytest.mark.slow
-def test_engines_agree_on_aligned_flags_over_a_grid():
+@pytest.mark.parametrize(
+    "impl",
+    [
+        "jax",
+        pytest.param(
+            "warp",
+            marks=[
+                pytest.mark.gpu,
+                pytest.mark.skipif(not _warp_ready(), reason="needs a GPU and warp-lang"),
+            ],
+        ),
+    ],
+)
+def test_engines_agree_on_aligned_flags_over_a_grid(impl):
     """>= 200 perturbations x 2 designs (V-groove and flat): >= 95% identical aligned flags."""
     from mujoco import mjx
 
@@ -105,9 +172,12 @@ def test_engines_agree_on_aligned_flags_over_a_grid():
     perts, shape = grasp.grid_perturbations(task.perturb)
     centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
     params = _designs(task, [task.finger.cutdepth_mm, 0.0])
-    mx = mjx.put_model(sc.model)
+    mx = mjx.put_model(sc.model, impl=impl)
     bm, axes = scene.apply_designs_mjx(mx, sc, params)
-    m = jax.jit(lambda mm, p: grasp.simulate_mjx(mm, axes, sc, task, p))(bm, jnp.asarray(perts))
+    d0 = grasp.make_template_data(sc.model, impl, 2 * perts.shape[0])
+    m = jax.jit(lambda mm, p: grasp.simulate_mjx(mm, axes, sc, task, p, data=d0))(
+        bm, jnp.asarray(perts)
+    )
     c = grasp.simulate_c(sc, task, jax.tree_util.tree_map(np.asarray, params), perts)
     om = grasp.classify(sc, task, m, params.stroke, nominal=centre)
     oc = grasp.classify(sc, task, c, np.asarray(params.stroke), nominal=centre)
