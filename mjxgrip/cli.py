@@ -92,10 +92,13 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_run(args) -> int:
+    from mjxgrip.parallel import initialize_distributed
     from mjxgrip.workflow import run
 
+    task = _task(args)
+    initialize_distributed(task.parallel)  # several processes (SLURM, Open MPI); else a no-op
     res = run(
-        _task(args),
+        task,
         Path(args.out),
         resume=args.resume,
         progress=not args.quiet,

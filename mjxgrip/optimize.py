@@ -299,7 +299,8 @@ def init_state(key: jax.Array, x0_unit: jax.Array, *, spec: OptimizeSpec) -> Opt
     )
 
 
-def _call_objective(objective: Objective, key: jax.Array, unit: jax.Array):
+def call_objective(objective: Objective, key: jax.Array, unit: jax.Array):
+    """`objective(key, unit)` as `(fitness (pop,), aux)`, with its shapes and dtype checked."""
     out = objective(key, unit)
     fitness, aux = out if isinstance(out, tuple) else (out, {})
     fitness = jnp.asarray(fitness)
@@ -348,7 +349,7 @@ def generation_step(
         genotypes, es = strategy.ask(k_ask, state.es, params)
         unit = _to_unit(genotypes, spec)
     with jax.named_scope("evaluate"):
-        fitness, aux = _call_objective(objective, k_eval, unit)
+        fitness, aux = call_objective(objective, k_eval, unit)
     with jax.named_scope("tell"):
         es, _ = strategy.tell(k_tell, genotypes, fitness, es, params)
         if spec.bounds == "transform":
@@ -415,7 +416,7 @@ def run_until(
     `state.generation` reaches `max_generations`. The final `num_evals` counts evaluations to the
     target (the fitness of a generation's candidates is known only after the whole generation).
     """
-    objective_only = lambda k, u: _call_objective(objective, k, u)[0]
+    objective_only = lambda k, u: call_objective(objective, k, u)[0]
 
     def cond(s):
         return (s.best_fitness > target_fitness) & (s.generation < max_generations)
@@ -841,7 +842,7 @@ def compiled(evaluate: Objective, spec: OptimizeSpec):
     (fitness (B,), aux)`.
     """
     step = jax.jit(functools.partial(generation_step, objective=evaluate, spec=spec))
-    return step, jax.jit(functools.partial(_call_objective, evaluate))
+    return step, jax.jit(functools.partial(call_objective, evaluate))
 
 
 def run_workflow(
@@ -855,6 +856,7 @@ def run_workflow(
     progress: bool = True,
     optimize_if_compensates: bool = False,
     on_generation: Callable[[int, GenerationRecord], None] | None = None,
+    mesh: Any = None,
 ) -> WorkflowResult:
     """Evaluate the initial design, optimize with CMA-ES (checkpoint each generation), report.
 
@@ -877,6 +879,10 @@ def run_workflow(
         default the paper's Fig. 2 stops there).
       on_generation: called as `on_generation(generation, record)` after each generation's
         checkpoint (host record).
+      mesh: a `jax.sharding.Mesh` (`parallel.device_mesh`) to shard each generation's
+        population over (`parallel.sharded_generation_step`), also across processes: every
+        process then runs this function (SPMD), process 0 writes the checkpoint and the files,
+        and every process resumes from the same checkpoint. None = one device.
 
     Returns:
       `WorkflowResult`.
@@ -904,8 +910,17 @@ def run_workflow(
 
     key = jax.random.key(spec.seed)
     state = init_state(key, x0, spec=spec)
-    step, evaluate_once = compiled(evaluate, spec)
-    state_shape, record_shape = step.eval_shape(key, state)
+    if mesh is None:
+        step, evaluate_once = compiled(evaluate, spec)
+        save, load, primary, host = save_checkpoint, load_checkpoint, True, _to_host
+    else:
+        from mjxgrip import parallel
+
+        step, evaluate_once = parallel.sharded_compiled(evaluate, spec, mesh)
+        save = parallel.save_checkpoint_primary
+        load = functools.partial(parallel.load_checkpoint_all, mesh=mesh)
+        primary, host = parallel.is_primary(), parallel.to_host
+    state_shape, record_shape = jax.eval_shape(step, key, state)
 
     history: list[GenerationRecord] = []
     resumed_from = None
@@ -917,14 +932,12 @@ def run_workflow(
                 f"checkpoint {ckpt} was written by a different run (differs in {diff}); "
                 "remove it or run without --resume"
             )
-        state, history, _ = load_checkpoint(
-            ckpt, state_template=state_shape, record_template=record_shape
-        )
-        resumed_from = int(state.generation)
+        state, history, _ = load(ckpt, state_template=state_shape, record_template=record_shape)
+        resumed_from = int(host(state.generation))
 
     # Initial design, with generation 0's evaluation key (common random numbers with it).
     init_fit, init_aux = evaluate_once(generation_keys(key, 0)[1], jnp.asarray(x0)[None, :])
-    init_aux = _aux_dict(_to_host(init_aux))
+    init_aux = _aux_dict(host(init_aux))
     initial = {
         "fitness": float(np.asarray(init_fit)[0]),
         "aux": {k: v[0] for k, v in init_aux.items()},
@@ -934,19 +947,22 @@ def run_workflow(
         can_compensate = bool(init_aux["compensation_rate"][0] >= target)
 
     skip = can_compensate is True and not optimize_if_compensates
-    start = int(state.generation)
+    start = int(host(state.generation))
     stop = start if skip else max(start, spec.num_generations)
     timing = []
-    with tqdm(total=stop, initial=start, desc="CMA-ES", unit="gen", disable=not progress) as bar:
+    bar = tqdm(
+        total=stop, initial=start, desc="CMA-ES", unit="gen", disable=not (progress and primary)
+    )
+    with bar:
         for gen in range(start, stop):
             t0 = time.perf_counter()
             state, record = step(key, state)
-            record = _to_host(record)
+            record = host(record)
             timing.append(time.perf_counter() - t0)
             history.append(record)
             last = gen + 1 == stop
             if spec.checkpoint_every and ((gen + 1) % spec.checkpoint_every == 0 or last):
-                save_checkpoint(ckpt, state, history, meta=meta)
+                save(ckpt, state, history, meta=meta)
             bar.set_postfix(
                 best=f"{float(record.best_fitness):.4g}", sigma=f"{float(record.sigma):.3g}"
             )
@@ -954,12 +970,12 @@ def run_workflow(
             if on_generation is not None:
                 on_generation(gen, record)
 
-    state = _to_host(state)
+    state = host(state)
     pareto, points = _pareto_entries(history, target)
-    if history:
+    if history and primary:
         _atomic_write(out / "convergence.png", _plot_convergence(history, pop))
         paths["convergence_png"] = str(out / "convergence.png")
-    if points:
+    if points and primary:
         _atomic_write(out / "pareto.png", _plot_pareto(points))
         paths["pareto_png"] = str(out / "pareto.png")
     best_unit = np.asarray(state.best_unit) if history else x0
@@ -999,7 +1015,8 @@ def run_workflow(
         "pareto_front": pareto,
         "timing": {"generation_s_this_session": timing},
     }
-    _atomic_write(out / "optimization.json", json.dumps(_jsonable(report), indent=1).encode())
+    if primary:
+        _atomic_write(out / "optimization.json", json.dumps(_jsonable(report), indent=1).encode())
     paths["json"] = str(out / "optimization.json")
     return WorkflowResult(
         best_unit=best_unit,

@@ -88,6 +88,7 @@ __all__ = [
     "replicate",
     "to_host",
     "sharded_generation_step",
+    "sharded_compiled",
     "save_checkpoint_primary",
     "load_checkpoint_all",
     "run_sharded_generations",
@@ -742,6 +743,25 @@ def _jitted_step(objective: ShardedObjective, spec: OptimizeSpec, rep: NamedShar
         functools.partial(optimize.generation_step, objective=objective, spec=spec),
         out_shardings=rep,
     )
+
+
+@functools.lru_cache(maxsize=16)
+def sharded_compiled(
+    objective: Callable[[jax.Array, jax.Array], Any], spec: OptimizeSpec, mesh: Mesh
+):
+    """`optimize.compiled` with the population sharded over `mesh`: `(step, evaluate_once)`,
+    both taking host or replicated inputs and returning replicated outputs (SPMD over all
+    processes of the mesh)."""
+    from mjxgrip import optimize
+
+    sharded = ShardedObjective(objective, mesh)
+    rep = NamedSharding(mesh, PartitionSpec())
+    once = jax.jit(functools.partial(optimize.call_objective, sharded), out_shardings=rep)
+
+    def evaluate_once(key, unit):
+        return once(*replicate((key, unit), mesh))
+
+    return sharded_generation_step(objective=objective, spec=spec, mesh=mesh), evaluate_once
 
 
 def save_checkpoint_primary(

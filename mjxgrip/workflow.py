@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxgrip import api, geometry, grasp, optimize
+from mjxgrip import api, geometry, grasp, optimize, parallel
 from mjxgrip.config import TaskSpec, apply_overrides, builtin_config, task_to_dict
 
 __all__ = ["unit_to_design", "design_to_unit", "JointObjective", "cpu_budget", "run"]
@@ -100,6 +100,18 @@ def cpu_budget(task: TaskSpec, *, preset_given: bool) -> tuple[TaskSpec, str | N
         "pass a config (e.g. `mjxgrip run default`) for the full budget"
     )
     return sized, msg
+
+
+def population_mesh(task: TaskSpec):
+    """The device mesh to shard each generation's population over (`task.parallel.devices`),
+    or None: one device, `devices = "single"`, or the C engine (its rollouts run on the host's
+    cores, not on JAX devices)."""
+    if api.resolve_engine(task) != "mjx" or task.parallel.devices == "single":
+        return None
+    from mjxgrip import parallel
+
+    mesh = parallel.device_mesh(task.parallel)
+    return mesh if mesh.devices.size > 1 or jax.process_count() > 1 else None
 
 
 def population(task: TaskSpec) -> int:
@@ -292,6 +304,10 @@ def run(
         budget (`configs/cpu.toml`) and says so.
       optimize_always: optimize even if the initial design already compensates.
       on_generation: passed to `optimize.run_workflow` (called after each generation).
+
+    With several devices (or processes, `parallel.initialize_distributed`) the population of
+    each generation is sharded over them (`population_mesh`); every process runs this function
+    and process 0 writes the files.
     """
     t_start = time.perf_counter()
     out = Path(out_dir)
@@ -311,6 +327,10 @@ def run(
     prep_s = time.perf_counter() - t0
 
     objective = JointObjective(task)
+    mesh = population_mesh(task)
+    if mesh is not None:
+        print(f"sharding each generation over {mesh.devices.size} devices", flush=True)
+    primary = jax.process_index() == 0
     x0 = design_to_unit(init, task)
     names = [n for n, _, _ in _space(task)]
     res = optimize.run_workflow(
@@ -323,15 +343,22 @@ def run(
         progress=progress,
         optimize_if_compensates=optimize_always,
         on_generation=on_generation,
+        mesh=mesh,
     )
     t_opt = time.perf_counter()
     best = unit_to_design(jnp.asarray(res.best_unit)[None], task)
     # Re-evaluate on generation 0's draw with the optimizer's own compiled single evaluation
     # (no further compile); the initial design goes through the same unit-space round trip.
     eval_key = optimize.generation_keys(jax.random.key(task.optimize.seed), 0)[1]
-    _, evaluate_unit = optimize.compiled(objective, task.optimize)
-    final_m = api.Metrics(**evaluate_unit(eval_key, jnp.asarray(res.best_unit)[None])[1])
-    init_m = api.Metrics(**evaluate_unit(eval_key, jnp.asarray(x0)[None])[1])
+    if mesh is None:
+        _, evaluate_unit = optimize.compiled(objective, task.optimize)
+    else:
+        _, evaluate_unit = parallel.sharded_compiled(objective, task.optimize, mesh)
+
+    def metrics(unit) -> api.Metrics:
+        return api.Metrics(**parallel.to_host(evaluate_unit(eval_key, jnp.asarray(unit)[None])[1]))
+
+    final_m, init_m = metrics(res.best_unit), metrics(x0)
     t_eval = time.perf_counter()
     target = task.align.target_rate
     init_d, final_d = _metrics_dict(init_m), _metrics_dict(final_m)
@@ -341,24 +368,24 @@ def run(
     can_init = init_d["compensation_rate"] >= target
     can_final = final_d["compensation_rate"] >= target
 
-    geometry.export_finger_stl(
-        best.finger._replace(**{k: v[0] for k, v in best.finger._asdict().items()}),
-        task.finger.cut,
-        out / "finger_optimized.stl",
-        units="mm",
-    )
-    fig1 = _fig1(
-        out / "fig1_overlay.png",
-        task,
-        best,
-        f"optimized: step {final_design['theta_step_deg']:.2f} deg, compensation "
-        f"{final_d['compensation_rate']:.1%} (target {target:.0%})",
-    )
-    fig3 = _fig3(
-        out / "fig3_quantization.png",
-        task,
-        [("initial", init_design["theta_step_deg"]), ("optimized", final_design["theta_step_deg"])],
-    )
+    fig1 = fig3 = None
+    if primary:  # process 0 writes the files
+        geometry.export_finger_stl(
+            best.finger._replace(**{k: v[0] for k, v in best.finger._asdict().items()}),
+            task.finger.cut,
+            out / "finger_optimized.stl",
+            units="mm",
+        )
+        fig1 = _fig1(
+            out / "fig1_overlay.png",
+            task,
+            best,
+            f"optimized: step {final_design['theta_step_deg']:.2f} deg, compensation "
+            f"{final_d['compensation_rate']:.1%} (target {target:.0%})",
+        )
+        steps = [("initial", init_design["theta_step_deg"])]
+        steps.append(("optimized", final_design["theta_step_deg"]))
+        fig3 = _fig3(out / "fig3_quantization.png", task, steps)
     lines = [
         "mjxgrip run: joint finger + vision design",
         f"task: part {task.part.kind}, finger cut {task.finger.cut}, target compensation "
@@ -429,6 +456,7 @@ def run(
         "config": task_to_dict(task),
         "summary_text": summary,
     }
-    (out / "report.json").write_text(json.dumps(optimize._jsonable(report), indent=1))
-    (out / "summary.txt").write_text(summary + "\n")
+    if primary:
+        (out / "report.json").write_text(json.dumps(optimize._jsonable(report), indent=1))
+        (out / "summary.txt").write_text(summary + "\n")
     return report

@@ -157,6 +157,8 @@ def child_four_devices() -> dict:
 
 def child_distributed(port: int, pid: int, folder: str) -> dict:
     """One of two processes (2 CPU devices each) of a localhost `jax.distributed` run."""
+    import dataclasses
+
     import jax
     import jax.numpy as jnp
     from jax.experimental import multihost_utils
@@ -238,6 +240,32 @@ def child_distributed(port: int, pid: int, folder: str) -> dict:
         s, _ = plain(root, s)
     out["cma_rel_diff_vs_local"] = _rel_diff(straight, s)
     out["best_fitness"] = float(straight.best_fitness)
+    # the workflow's optimizer (optimize.run_workflow) on the 2-process mesh: interrupted after
+    # 2 generations and resumed to 3 == 3 straight == 3 on this process's own device
+    wtask = config.TaskSpec(optimize=dataclasses.replace(ospec, num_generations=3))
+    x0 = np.full((4,), 0.5, np.float32)
+
+    def workflow(sub, gens, *, resume=False, mesh=mesh):
+        t = dataclasses.replace(
+            wtask, optimize=dataclasses.replace(wtask.optimize, num_generations=gens)
+        )
+        res = optimize.run_workflow(
+            t, folder / sub, evaluate=_objective, x0=x0, resume=resume, progress=False, mesh=mesh
+        )
+        return res
+
+    workflow("wf", 2)
+    parallel.barrier("wf interrupted")
+    resumed_wf = workflow("wf", 3, resume=True)
+    straight_wf = workflow("wf_straight", 3)
+    local_wf = workflow(f"wf_local{pid}", 3, mesh=None)
+    out["wf_resumed_from"] = resumed_wf.resumed_from
+    out["wf_resume_equal"] = _same(
+        (resumed_wf.best_unit, resumed_wf.history), (straight_wf.best_unit, straight_wf.history)
+    )
+    out["wf_rel_diff_vs_local"] = _rel_diff(straight_wf.history, local_wf.history)
+    out["wf_best_unit"] = np.asarray(straight_wf.best_unit).tolist()
+    out["wf_files"] = sorted(p.name for p in (folder / "wf_straight").iterdir())
     out["wrote"] = parallel.save_checkpoint_primary(folder / "again.npz", straight, [])
     out["again_exists"] = (folder / "again.npz").exists()  # after the barrier, on both
     # per-process benchmark records: gathered on every process, and files merged by process 0
@@ -564,6 +592,11 @@ def test_two_process_distributed_run(distributed):
         assert r["cma_rel_diff_vs_local"] < 1e-5
         assert r["again_exists"]
         assert r["gathered"] == [0, 1]
+    for r in (r0, r1):
+        assert r["wf_resumed_from"] == 2 and r["wf_resume_equal"]
+        assert r["wf_rel_diff_vs_local"] < 1e-5
+    assert r0["wf_best_unit"] == r1["wf_best_unit"]
+    assert {"checkpoint.npz", "optimization.json", "convergence.png"} <= set(r0["wf_files"])
     assert r0["population_fitness"] == r1["population_fitness"]
     assert r0["best_fitness"] == r1["best_fitness"]
     assert (r0["wrote"], r1["wrote"]) == (True, False)  # only process 0 writes checkpoints
