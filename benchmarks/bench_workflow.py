@@ -4,7 +4,8 @@ does) timed from the task's preparation to the written report, with each generat
 
 Env: MJXGRIP_BENCH_GENERATIONS: generations to run (default: the task's 30 at "full"; fewer
 gives a projection to the task's count). MJXGRIP_BENCH_SET: `section.key=value` overrides
-separated by ";" (e.g. "engine.impl=jax").
+separated by ";" (e.g. "engine.impl=jax"). MJXGRIP_BENCH_REPORT: keep the run's report folder
+there (default: a temporary folder).
 """
 
 from __future__ import annotations
@@ -81,16 +82,18 @@ def bench_workflow(size: str) -> list[dict]:
         )
         last[0] = now
 
+    keep = os.environ.get("MJXGRIP_BENCH_REPORT")  # keep the report folder there
     with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(keep or tmp)
         rep = workflow.run(
             task,
-            Path(tmp),
+            folder,
             progress=False,
             preset_given=True,
             optimize_always=True,
             on_generation=on_generation,
         )
-        opt = json.loads((Path(tmp) / "optimization.json").read_text())
+        opt = json.loads((folder / "optimization.json").read_text())
     wall = time.perf_counter() - t0
     per_gen = opt["timing"]["generation_s_this_session"]
     steady = per_gen[1:] or per_gen

@@ -980,6 +980,9 @@ def run_workflow(
         paths["pareto_png"] = str(out / "pareto.png")
     best_unit = np.asarray(state.best_unit) if history else x0
     best_fitness = float(state.best_fitness) if history else initial["fitness"]
+    if history and np.isfinite(initial["fitness"]) and not best_fitness <= initial["fitness"]:
+        # the initial design is a candidate too: never report one worse than where we started
+        best_unit, best_fitness = x0, initial["fitness"]
     report = {
         "config": task_to_dict(task),
         "param_names": names,
