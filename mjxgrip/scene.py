@@ -152,7 +152,9 @@ def build_mjcf(
     """The scene's MJCF (nominal finger design from `task.finger`; boxes, or `finger_meshes`)."""
     sim = task.sim
     params = geometry.FingerParams.from_spec(task.finger)
-    boxes = jax.tree_util.tree_map(np.asarray, geometry.finger_boxes(params, task.finger.cut))
+    # one compiled call instead of ~30 eager ops (each its own compile on a GPU)
+    boxes = jax.jit(geometry.finger_boxes, static_argnums=1)(params, task.finger.cut)
+    boxes = jax.tree_util.tree_map(np.asarray, boxes)
     opening = float(params.jawdist) + float(params.stroke)
     length = float(params.length)
 
