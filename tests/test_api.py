@@ -174,3 +174,18 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     # resume of a finished run re-evaluates nothing and reports the same result
     rep2 = workflow.run(t, tmp_path, progress=False, resume=True)
     assert rep2["final"]["design"] == rep["final"]["design"]
+
+
+def test_engine_impl_resolution_on_cpu():
+    cpu = config.TaskSpec()
+    assert api.resolve_impl(cpu) == "jax"  # auto: Warp needs a CUDA GPU
+    assert api.engine_label(cpu) == "c-mujoco"
+    mjx_task = config.load_task(None, ["engine.engine=mjx", "engine.impl=warp"])
+    with pytest.raises(config.ConfigError, match=r'engine.impl = "warp" needs'):
+        api.resolve_impl(mjx_task)
+    assert api.engine_label(config.load_task(None, ["engine.engine=mjx"])) == "mjx-jax"
+    with pytest.raises(config.ConfigError, match=r"engine.impl = 'cuda' is not allowed"):
+        config.load_task(None, ["engine.impl=cuda"])
+    # the C engine, or a single device, does not shard the population
+    assert workflow.population_mesh(cpu) is None
+    assert workflow.population_mesh(config.load_task(None, ["engine.engine=mjx"])) is None

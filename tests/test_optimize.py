@@ -468,6 +468,28 @@ def test_workflow_stops_when_the_initial_design_compensates(tmp_path):
     assert json.loads((tmp_path / "optimization.json").read_text())["optimized"] is False
 
 
+def _bowl(key, unit):
+    """Noise-free bowl whose minimum is at 0.5 in every coordinate."""
+    return jnp.sum((unit - 0.5) ** 2, -1)
+
+
+def test_forced_optimization_never_reports_worse_than_the_start(tmp_path):
+    # Started at the optimum, one generation samples only worse candidates: the result is x0.
+    x0 = np.full((3,), 0.5, np.float32)
+    res = mo.run_workflow(
+        _task(num_generations=1),
+        tmp_path,
+        evaluate=_bowl,
+        x0=x0,
+        progress=False,
+        optimize_if_compensates=True,
+    )
+    assert len(res.history) == 1
+    assert np.min(res.history[0].fitness) > 0.0  # every candidate is worse than the start
+    assert res.best_fitness == 0.0 and np.array_equal(res.best_unit, x0)
+    assert json.loads((tmp_path / "optimization.json").read_text())["best"]["fitness"] == 0.0
+
+
 # ---------------------------------------------------------------------------------------------
 # Bad input
 
