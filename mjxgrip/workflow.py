@@ -108,8 +108,6 @@ def population_mesh(task: TaskSpec):
     cores, not on JAX devices)."""
     if api.resolve_engine(task) != "mjx" or task.parallel.devices == "single":
         return None
-    from mjxgrip import parallel
-
     mesh = parallel.device_mesh(task.parallel)
     return mesh if mesh.devices.size > 1 or jax.process_count() > 1 else None
 
