@@ -30,6 +30,7 @@ import numpy as np
 from mjxgrip import geometry
 from mjxgrip import scene as scene_lib
 from mjxgrip.config import ConfigError, PerturbSpec, TaskSpec
+from mjxgrip.parallel import map_prefix
 
 __all__ = [
     "Status",
@@ -351,12 +352,8 @@ def _is_warp(mx: Any) -> bool:
 
 def num_designs(mx: Any, in_axes: Any) -> int:
     """The design batch size of a design-batched mjx.Model (`scene.apply_designs_mjx`)."""
-    sizes = set()
-    jax.tree_util.tree_map(
-        lambda ax, x: ax is None or sizes.add(x.shape[0]),
-        in_axes,
-        mx,
-        is_leaf=lambda a: a is None,
+    sizes = set(
+        jax.tree.leaves(map_prefix(lambda ax, x: None if ax is None else x.shape[0], in_axes, mx))
     )
     if len(sizes) != 1:
         raise ValueError(f"the model's batched fields need one design count, got {sorted(sizes)}")
@@ -377,12 +374,7 @@ def flatten_worlds(mx: Any, in_axes: Any, perturbations: jax.Array) -> tuple[Any
     if perts.shape[0] != d:
         raise ValueError(f"perturbations have {perts.shape[0]} designs, the model has {d}")
     p = perts.shape[1]
-    fm = jax.tree_util.tree_map(
-        lambda ax, x: x if ax is None else jnp.repeat(x, p, axis=0),
-        in_axes,
-        mx,
-        is_leaf=lambda a: a is None,
-    )
+    fm = map_prefix(lambda ax, x: x if ax is None else jnp.repeat(x, p, axis=0), in_axes, mx)
     return fm, perts.reshape(d * p, 3), (d, p)
 
 

@@ -89,6 +89,7 @@ __all__ = [
     "to_host",
     "sharded_generation_step",
     "sharded_compiled",
+    "map_prefix",
     "save_checkpoint_primary",
     "load_checkpoint_all",
     "run_sharded_generations",
@@ -435,7 +436,7 @@ def _num_shards(mesh: Mesh) -> int:
     return int(mesh.shape[BATCH_AXIS])
 
 
-def _map_prefix(fn: Callable[[Any, Any], Any], axes: Any, arg: Any) -> Any:
+def map_prefix(fn: Callable[[Any, Any], Any], axes: Any, arg: Any) -> Any:
     """Apply `fn(axis, leaf)` to every leaf of `arg` under the in_axes prefix tree `axes`."""
     return jax.tree.map(
         lambda a, sub: jax.tree.map(lambda x: fn(a, x), sub),
@@ -520,7 +521,7 @@ def shard_batch(
         sizes = {}
         for i, (arg, ax) in enumerate(zip(args, axes, strict=True)):
             lead = lambda a, x: (int(jnp.shape(x)[0]) if jnp.ndim(x) else -1) if a == 0 else None
-            for path, n in jax.tree_util.tree_flatten_with_path(_map_prefix(lead, ax, arg))[0]:
+            for path, n in jax.tree_util.tree_flatten_with_path(map_prefix(lead, ax, arg))[0]:
                 sizes[f"argument {i}{jax.tree_util.keystr(path)}"] = n
         if not sizes or len(set(sizes.values())) != 1 or min(sizes.values()) < 1:
             raise ValueError(
@@ -532,9 +533,9 @@ def shard_batch(
         # Called eagerly, inputs committed elsewhere (mjx.put_model commits to device 0) are
         # copied onto the mesh first; under an outer jit, they must already be there.
         args = tuple(_onto_mesh(a, mesh) for a in args)
-        padded = [_map_prefix(_pad_leaf(num), ax, a) for a, ax in zip(args, axes, strict=True)]
+        padded = [map_prefix(_pad_leaf(num), ax, a) for a, ax in zip(args, axes, strict=True)]
         specs = tuple(
-            _map_prefix(lambda a, _: row if a == 0 else rep, ax, arg)
+            map_prefix(lambda a, _: row if a == 0 else rep, ax, arg)
             for arg, ax in zip(args, axes, strict=True)
         )
 
