@@ -92,11 +92,9 @@ def bench_c(size: str) -> list[dict]:
 
 
 def _bench_mjx_one(n: int, repeats: int, impl: str) -> dict:
-    from mujoco import mjx
-
     task, sc, perts, params = _setup(n)
     steps = len(grasp.control_schedule(task))
-    mx = mjx.put_model(sc.model, impl=impl)
+    mx = grasp.put_model(sc.model, impl)
     bm, axes = scene.apply_designs_mjx(mx, sc, jax.tree_util.tree_map(jnp.asarray, params))
     d0 = grasp.make_template_data(sc.model, impl, n)
     fn = jax.jit(lambda m, p: grasp.simulate_mjx(m, axes, sc, task, p, data=d0))

@@ -133,15 +133,13 @@ def _measure(mesh, sc, task, mx, impl, cfg, scope: str) -> dict:
 
 
 def bench_scale(size: str) -> list[dict]:
-    from mujoco import mjx
-
     info = parallel.initialize_distributed()
     cfg = _sizes(size)
     impl = os.environ.get("MJXGRIP_BENCH_IMPL", "jax")
     task = _task(cfg["short"])
     sc = scene.build_scene(task)
     # put_model's default device is jax.devices()[0], which belongs to process 0
-    mx = mjx.put_model(sc.model, impl=impl, device=jax.local_devices()[0])
+    mx = grasp.put_model(sc.model, impl, device=jax.local_devices()[0])
     where = {
         "engine": f"mjx-{impl}",
         "num_processes": jax.process_count(),

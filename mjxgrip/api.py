@@ -127,27 +127,21 @@ def _has_warp() -> bool:
 
 
 def resolve_impl(task: TaskSpec) -> str:
-    """The MJX implementation: the configured one, or for "auto" Warp on a GPU with warp-lang
-    installed and JAX otherwise.
+    """The MJX implementation: the configured one, or for "auto" Warp on a CUDA GPU with
+    warp-lang installed and JAX otherwise. An explicit "warp" also runs on the CPU (Warp's LLVM
+    backend): correct, for tests, but slower than the C engine.
 
     Raises:
-      ConfigError: engine.impl = "warp" without warp-lang or without a CUDA GPU.
+      ConfigError: engine.impl = "warp" without warp-lang installed.
     """
     impl = task.engine.impl
-    gpu = jax.default_backend() in ("gpu", "cuda")
     if impl == "auto":
-        return "warp" if gpu and _has_warp() else "jax"
-    if impl == "warp" and resolve_engine(task) == "mjx":
-        if not _has_warp():
-            raise ConfigError(
-                'engine.impl = "warp" needs warp-lang: pip install "mjxgrip[warp]" '
-                '(or choose engine.impl = "jax" or "auto")'
-            )
-        if not gpu:
-            raise ConfigError(
-                f'engine.impl = "warp" needs a CUDA GPU; JAX runs on {jax.default_backend()!r} '
-                '(choose engine.impl = "jax" or "auto")'
-            )
+        return "warp" if jax.default_backend() in ("gpu", "cuda") and _has_warp() else "jax"
+    if impl == "warp" and resolve_engine(task) == "mjx" and not _has_warp():
+        raise ConfigError(
+            'engine.impl = "warp" needs warp-lang: pip install "mjxgrip[warp]" '
+            '(or choose engine.impl = "jax" or "auto")'
+        )
     return impl
 
 
@@ -237,9 +231,7 @@ def _task_context(task: TaskSpec) -> TaskContext:
     sc = scene_lib.build_scene(task)
     mx = None
     if engine == "mjx":
-        from mujoco import mjx
-
-        mx = mjx.put_model(sc.model, impl=impl)
+        mx = grasp.put_model(sc.model, impl)
     grid, shape = grasp.grid_perturbations(task.perturb)
     centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
     table, runtime_model = _vision_state(_vision_key(task))
@@ -571,10 +563,8 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
             progress=bar.update,
         )
     else:
-        from mujoco import mjx
-
         impl = resolve_impl(task)
-        mx = mjx.put_model(sc.model, impl=impl)
+        mx = grasp.put_model(sc.model, impl)
         bm, axes = scene_lib.apply_designs_mjx(mx, sc, jax.tree_util.tree_map(jnp.asarray, batch))
         chunk = 8192
         d0 = grasp.make_template_data(sc.model, impl, min(chunk, len(perts)))

@@ -274,7 +274,8 @@ class EngineSpec:
     """Which physics engine runs the rollouts."""
 
     engine: str = "auto"  # "auto": MJX on GPU, C MuJoCo (mujoco.rollout) otherwise
-    # MJX implementation: "warp" (MuJoCo Warp; `pip install mjxgrip[warp]`, CUDA GPUs), "jax", or
+    # MJX implementation: "warp" (MuJoCo Warp; `pip install mjxgrip[warp]`; CUDA GPUs, or the CPU
+    # for tests), "jax", or
     # "auto": Warp on a GPU where warp-lang is installed, JAX otherwise
     impl: str = "auto"
     num_threads: int = 0  # C engine threads; 0 = all cores

@@ -264,6 +264,25 @@ WARP_CONTACTS_PER_WORLD = 64  # naconmax per rollout for MJX-Warp (14 box-part p
 WARP_NJMAX = 256  # constraint rows per rollout for MJX-Warp
 
 
+def put_model(model: mujoco.MjModel, impl: str, device: Any = None) -> Any:
+    """`mjx.put_model` for the given implementation. For MuJoCo Warp, solver and line-search
+    iteration caps reached are not printed: the caps (`opt.iterations`, `opt.ls_iterations`) are
+    deliberate settings, as in C MuJoCo, which counts them silently. Buffer overflows (contacts,
+    constraint rows) still print."""
+    from mujoco import mjx
+
+    mx = mjx.put_model(model, impl=impl, device=device)
+    if impl == "warp":
+        from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
+        ow = mx.opt._impl
+        mask = ~(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+        mx = mx.replace(
+            opt=mx.opt.replace(_impl=ow.replace(warn_overflow=int(ow.warn_overflow & mask)))
+        )
+    return mx
+
+
 def make_template_data(model: mujoco.MjModel, impl: str, num_rollouts: int) -> Any:
     """An unbatched mjx.Data to start every rollout from (None for the JAX implementation, where
     each rollout makes its own). MJX-Warp sizes contact buffers over all worlds at once and

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 import math
 
@@ -181,8 +182,11 @@ def test_engine_impl_resolution_on_cpu():
     assert api.resolve_impl(cpu) == "jax"  # auto: Warp needs a CUDA GPU
     assert api.engine_label(cpu) == "c-mujoco"
     mjx_task = config.load_task(None, ["engine.engine=mjx", "engine.impl=warp"])
-    with pytest.raises(config.ConfigError, match=r'engine.impl = "warp" needs'):
-        api.resolve_impl(mjx_task)
+    if importlib.util.find_spec("warp") is None:
+        with pytest.raises(config.ConfigError, match=r'engine.impl = "warp" needs warp-lang'):
+            api.resolve_impl(mjx_task)
+    else:  # Warp's CPU backend runs an explicit "warp"
+        assert api.resolve_impl(mjx_task) == "warp"
     assert api.engine_label(config.load_task(None, ["engine.engine=mjx"])) == "mjx-jax"
     with pytest.raises(config.ConfigError, match=r"engine.impl = 'cuda' is not allowed"):
         config.load_task(None, ["engine.impl=cuda"])

@@ -144,7 +144,7 @@ def test_flat_world_rollouts_equal_designs_x_perturbations(short_task, compiled)
 def _warp_ready() -> bool:
     import importlib.util
 
-    return jax.default_backend() == "gpu" and importlib.util.find_spec("warp") is not None
+    return importlib.util.find_spec("warp") is not None  # Warp also runs on the CPU (LLVM)
 
 
 @pytest.mark.slow
@@ -154,17 +154,12 @@ def _warp_ready() -> bool:
         "jax",
         pytest.param(
             "warp",
-            marks=[
-                pytest.mark.gpu,
-                pytest.mark.skipif(not _warp_ready(), reason="needs a GPU and warp-lang"),
-            ],
+            marks=pytest.mark.skipif(not _warp_ready(), reason="needs warp-lang"),
         ),
     ],
 )
 def test_engines_agree_on_aligned_flags_over_a_grid(impl):
     """>= 200 perturbations x 2 designs (V-groove and flat): >= 95% identical aligned flags."""
-    from mujoco import mjx
-
     task = config.TaskSpec(
         perturb=config.PerturbSpec(x_mm=(-2, 2, 3), y_mm=(-4, 4, 9), theta_deg=(-16, 16, 9))
     )
@@ -172,7 +167,7 @@ def test_engines_agree_on_aligned_flags_over_a_grid(impl):
     perts, shape = grasp.grid_perturbations(task.perturb)
     centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
     params = _designs(task, [task.finger.cutdepth_mm, 0.0])
-    mx = mjx.put_model(sc.model, impl=impl)
+    mx = grasp.put_model(sc.model, impl)
     bm, axes = scene.apply_designs_mjx(mx, sc, params)
     d0 = grasp.make_template_data(sc.model, impl, 2 * perts.shape[0])
     m = jax.jit(lambda mm, p: grasp.simulate_mjx(mm, axes, sc, task, p, data=d0))(
