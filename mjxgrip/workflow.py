@@ -147,16 +147,26 @@ def _design_dict(design: api.Design, task: TaskSpec) -> dict[str, Any]:
 
 
 def _grid_outcomes(task: TaskSpec, design: api.Design, extra: np.ndarray) -> grasp.Outcomes:
-    """Host-side outcomes of one design over the grid plus `extra` perturbations (for figures)."""
+    """Host-side outcomes of one design over the grid plus `extra` perturbations (for figures).
+
+    Rolled out on C MuJoCo (all cores) whatever the task's engine: one design's ~1.5k rollouts
+    take about a second there, where an MJX engine would compile its rollouts for this shape
+    again (tens of seconds). The engines agree on >= 95 % of aligned flags (tests/test_engines).
+    """
     ctx = api.task_context(task)
-    perts = jnp.asarray(np.concatenate([ctx.grid, extra]))[None]
-    snaps = jax.jit(lambda f, p: api._rollouts(ctx, f, p))(design.finger, perts)
-    out = grasp.classify(ctx.scene, task, snaps, design.finger.stroke, nominal=ctx.centre)
+    perts = np.concatenate([ctx.grid, extra]).astype(np.float32)[None]
+    finger = jax.tree_util.tree_map(np.asarray, design.finger)
+    snaps = grasp.simulate_c(ctx.scene, task, finger, perts, num_threads=task.engine.num_threads)
+    with jax.default_device(jax.devices("cpu")[0]):
+        out = grasp.classify(ctx.scene, task, snaps, finger.stroke, nominal=ctx.centre)
     return jax.tree_util.tree_map(lambda x: np.asarray(x)[0], out)
 
 
-def _fig1(path: Path, task: TaskSpec, design: api.Design, title: str) -> dict:
-    """Fig. 1 style: the vision error cloud (as grasp perturbations) on the alignment map."""
+def _fig1(path: Path, task: TaskSpec, design: api.Design, title: str, key: jax.Array) -> dict:
+    """Fig. 1 style: the vision error cloud (as grasp perturbations) on the alignment map.
+
+    `key` draws the vision errors: the final evaluation's key, so the plotted grasps are the
+    ones its compensation rate counts."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -168,9 +178,7 @@ def _fig1(path: Path, task: TaskSpec, design: api.Design, title: str) -> dict:
     step = jnp.asarray(design.vision.theta_step_rad)[0]
     errors = vision.errors_for_step(ctx.table, step)
     vis = np.asarray(
-        api._vision_perturbations(
-            jax.random.key(0), ctx, errors, task.align.num_compensation_grasps
-        )
+        api._vision_perturbations(key, ctx, errors, task.align.num_compensation_grasps)
     )
     out = _grid_outcomes(task, design, vis)
     g = ctx.grid.shape[0]
@@ -201,7 +209,7 @@ def _fig1(path: Path, task: TaskSpec, design: api.Design, title: str) -> dict:
         s=6,
         c=np.where(va, "tab:red", "black"),
         alpha=0.6,
-        label="vision errors as grasp perturbations (black: not aligned)",
+        label="vision errors as grasp perturbations (black: not aligned; C MuJoCo rollouts)",
     )
     ax.set_xlabel("dtheta [deg]")
     ax.set_ylabel("dy [mm]")
@@ -380,6 +388,7 @@ def run(
             best,
             f"optimized: step {final_design['theta_step_deg']:.2f} deg, compensation "
             f"{final_d['compensation_rate']:.1%} (target {target:.0%})",
+            eval_key,
         )
         steps = [("initial", init_design["theta_step_deg"])]
         steps.append(("optimized", final_design["theta_step_deg"]))

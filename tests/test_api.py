@@ -172,6 +172,10 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     ):
         assert (tmp_path / f).stat().st_size > 0, f
     assert "can compensate: NO" in (tmp_path / "summary.txt").read_text()
+    # Fig. 1 plots the final evaluation's own vision draws (same engine here: the same rate)
+    assert rep["fig1"]["compensation_rate_plotted"] == pytest.approx(
+        rep["final"]["metrics"]["compensation_rate"], abs=1e-6
+    )
     # resume of a finished run re-evaluates nothing and reports the same result
     rep2 = workflow.run(t, tmp_path, progress=False, resume=True)
     assert rep2["final"]["design"] == rep["final"]["design"]
