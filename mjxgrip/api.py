@@ -151,8 +151,9 @@ def engine_label(task: TaskSpec) -> str:
 
 
 def _runtime_model(task: TaskSpec):
-    """Predicted matcher runtime per image: from the vision spec's fitted coefficients if set,
-    else measured now on this device (the JAX matcher at a few template counts)."""
+    """Predicted matcher runtime per pick: from the task's coefficients if set, else measured now
+    with `vision.runtime_backend` (OpenCV one image at a time on one CPU core, or the JAX matcher
+    batched on the current device) at a few template counts."""
     from mjxgrip import vision
 
     spec = task.vision
@@ -169,15 +170,24 @@ def _runtime_model(task: TaskSpec):
 
     # Four template counts, a line fitted with non-negative slope and intercept: on a loaded
     # machine an unconstrained fit of a few noisy timings can come out with a negative slope.
+    be = spec.runtime_backend
     images, _ = vision.render_scene_set(jax.random.key(spec.seed + 1), task, spec.runtime_images)
     rt = measure_runtime(
-        task, (20.0, 10.0, 5.0, 2.5), np.asarray(images), backends=("jax",), repeats=3
+        task,
+        (20.0, 10.0, 5.0, 2.5),
+        np.asarray(images),
+        backends=(be,),
+        repeats=3,
+        num_threads=1,  # OpenCV: one image after another on one core (unused by JAX)
     )
     n = np.asarray(rt["num_templates"], np.float64)
-    t = np.asarray(rt["jax_s"], np.float64)
+    t = np.asarray(rt[f"{be}_s"], np.float64)
     (icpt, slope), _ = nnls(np.stack([np.ones_like(n), n], -1), t)
-    label = rt.get("jax_model", {}).get("label", "jax")
-    return vision.RuntimeModel(jnp.float32(icpt), jnp.float32(slope), label=f"{label} (measured)")
+    label = rt.get(f"{be}_model", {}).get("label", be)
+    where = "1 CPU core" if be == "opencv" else rt["device"]
+    return vision.RuntimeModel(
+        jnp.float32(icpt), jnp.float32(slope), label=f"{label} (measured, {where})"
+    )
 
 
 def _vision_key(task: TaskSpec) -> TaskSpec:

@@ -351,6 +351,12 @@ class VisionSpec:
     gross_position_mm: float = 2.0
     table_step_deg: float = 0.5  # fine angle grid of the optimizer's VisionTable
     runtime_images: int = 8  # images timed per quantization (OpenCV and JAX)
+    # The matcher whose per-pick runtime the optimizer trades against (unless align.runtime_*
+    # give the coefficients): "opencv" times OpenCV one image at a time on one CPU core, as a
+    # vision PC runs each pick, the same on any machine that runs mjxgrip; "jax" times the JAX
+    # matcher batched on the current device (throughput; on a GPU nearly flat in the template
+    # count, which leaves the optimizer no runtime to trade).
+    runtime_backend: str = "opencv"
     seed: int = 0
 
     def __post_init__(self):
@@ -411,6 +417,7 @@ class VisionSpec:
         r("vision", "gross_position_mm", self.gross_position_mm, 0.0, 1000.0)
         r("vision", "table_step_deg", self.table_step_deg, 0.05, 5.0)
         r("vision", "runtime_images", self.runtime_images, 1, 100_000)
+        _check_choice("vision", "runtime_backend", self.runtime_backend, ("opencv", "jax"))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -197,3 +197,21 @@ def test_engine_impl_resolution_on_cpu():
     # the C engine, or a single device, does not shard the population
     assert workflow.population_mesh(cpu) is None
     assert workflow.population_mesh(config.load_task(None, ["engine.engine=mjx"])) is None
+
+
+def test_runtime_model_is_measured_on_the_chosen_matcher(task):
+    """Without coefficients the runtime model is measured: OpenCV on one core by default (the
+    same on any host), the JAX matcher on the current device on request."""
+    base = dataclasses.replace(
+        task,
+        align=dataclasses.replace(task.align, runtime_intercept_s=0.0, runtime_per_template_s=0.0),
+        vision=dataclasses.replace(task.vision, runtime_images=1),
+    )
+    for backend, where in (("opencv", "1 CPU core"), ("jax", jax.devices()[0].device_kind)):
+        t = dataclasses.replace(
+            base, vision=dataclasses.replace(base.vision, runtime_backend=backend)
+        )
+        m = api._runtime_model(t)
+        assert m.label.startswith(backend) and m.label.endswith(f"(measured, {where})")
+        icpt, slope = float(m.intercept_s), float(m.per_template_s)
+        assert icpt >= 0 and slope >= 0 and icpt + 36 * slope > 0  # matching takes time

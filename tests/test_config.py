@@ -43,6 +43,10 @@ def test_file_and_dotted_overrides(tmp_path):
         ("[perturb]\ny_mm = [3, -3, 5]\n", "perturb.y_mm"),
         ("[align]\ntarget_rate = 1.5\n", "align.target_rate"),
         ("[sim]\nimpratio = nan\n", "sim.impratio"),
+        (
+            "[vision]\nruntime_backend = 'gpu'\n",
+            r"vision.runtime_backend = 'gpu' is not allowed: choose one of \['opencv', 'jax'\]",
+        ),
         ("[finger\n", "invalid TOML"),
     ],
 )
