@@ -424,14 +424,54 @@ def apply_designs_mjx(mx: Any, scene: Scene, params: geometry.FingerParams) -> t
 
 
 def apply_design_c(scene: Scene, params: geometry.FingerParams) -> mujoco.MjModel:
-    """A copy of the scene's MjModel with one (unbatched) finger design applied."""
+    """A copy of the scene's MjModel with one (unbatched) finger design applied.
+
+    C MuJoCo also culls collisions with each body's bounding-volume hierarchy (`bvh_aabb`),
+    which the compiler computed for the nominal finger: it is recomputed for the design's boxes,
+    or contacts with a box that moved out of its nominal bounds would be missed."""
     m = copy.copy(scene.model)
     fields = jax.tree_util.tree_map(np.asarray, design_fields(scene, params))
     for name, value in fields.items():
         target = getattr(m, name)
         idx = _field_index(scene, name)
         target[idx] = np.asarray(value, dtype=target.dtype).reshape(target[idx].shape)
+    if not scene.mesh_fingers:
+        geoms = np.array(scene.finger_geom_ids[0] + scene.finger_geom_ids[1])
+        # the compiler marked geoms sharing their body's frame (skipped in the kinematics); a
+        # design moves and turns them, so their poses must be computed
+        m.geom_sameframe[geoms] = mujoco.mjtSameFrame.mjSAMEFRAME_NONE
+        for body in scene.finger_body_ids:
+            _refit_bvh(m, body)
     return m
+
+
+def _refit_bvh(m: mujoco.MjModel, body: int) -> None:
+    """Recompute the AABBs of a body's BVH in place from its geoms' current pos/quat/aabb:
+    leaves bound their geom, inner nodes their children. As the compiler does, the boxes are
+    (centre, half-size) in the body's inertial frame (`body_ipos`, `body_iquat`)."""
+
+    def mat(q):
+        r = np.empty(9)
+        mujoco.mju_quat2Mat(r, q)
+        return r.reshape(3, 3)
+
+    adr, num = int(m.body_bvhadr[body]), int(m.body_bvhnum[body])
+    aabb = m.bvh_aabb.reshape(-1, 6)
+    child = m.bvh_child.reshape(-1, 2)
+    inertial = mat(m.body_iquat[body]).T  # body frame -> inertial frame
+    lo = np.empty((num, 3))
+    hi = np.empty((num, 3))
+    for k in reversed(range(num)):  # children come after their parent
+        g = int(m.bvh_nodeid[adr + k])
+        if g >= 0:
+            rot = inertial @ mat(m.geom_quat[g])
+            centre = inertial @ (m.geom_pos[g] - m.body_ipos[body]) + rot @ m.geom_aabb[g, :3]
+            half = np.abs(rot) @ m.geom_aabb[g, 3:]
+            lo[k], hi[k] = centre - half, centre + half
+        else:
+            a, b = child[adr + k]
+            lo[k], hi[k] = np.minimum(lo[a], lo[b]), np.maximum(hi[a], hi[b])
+    aabb[adr : adr + num] = np.concatenate([(lo + hi) / 2, (hi - lo) / 2], axis=-1)
 
 
 # ---------------------------------------------------------------------------------------------

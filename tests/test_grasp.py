@@ -135,6 +135,29 @@ def test_c_engine_is_deterministic(sc, task):
         np.testing.assert_array_equal(x, y)
 
 
+def test_design_patched_into_c_model_rolls_out_as_if_compiled(task):
+    """A design far from the nominal one (a deep, wide V set into a flat finger's scene)
+    simulates exactly like the same design compiled from its MJCF. The compiler's per-body
+    collision bounds (`bvh_aabb`) and same-frame flags (`geom_sameframe`) describe the nominal
+    finger: left stale, the jaws close 1 mm deeper and the part turns instead of aligning."""
+    changes = dict(cutdepth_mm=6.1, cutangle_deg=105.8, width_mm=28.9, depth_mm=32.4, force_n=9.3)
+    params = _params(task, **changes)
+
+    def with_finger(**c):
+        return dataclasses.replace(task, finger=dataclasses.replace(task.finger, **c))
+
+    flat = scene.build_scene(with_finger(cutdepth_mm=0.0))  # an optimization from a flat finger
+    compiled = scene.build_scene(with_finger(**changes))
+    perts = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.5 * DEG], [0.0, 0.3e-3, -5.0 * DEG]])
+    a = grasp.simulate_c(flat, task, params, perts)
+    b = grasp.simulate_c(compiled, task, params, perts)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-9)
+    # and that design aligns: the V turns the part back to the nominal angle
+    out = grasp.classify(flat, task, a, params.stroke, nominal=0)
+    assert np.asarray(out.aligned).all()
+
+
 def test_sample_perturbations_bounds_and_batch_invariance(task):
     key = jax.random.key(0)
     big = np.asarray(grasp.sample_perturbations(key, task.perturb, 64))
