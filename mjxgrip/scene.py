@@ -426,9 +426,10 @@ def apply_designs_mjx(mx: Any, scene: Scene, params: geometry.FingerParams) -> t
 def apply_design_c(scene: Scene, params: geometry.FingerParams) -> mujoco.MjModel:
     """A copy of the scene's MjModel with one (unbatched) finger design applied.
 
-    C MuJoCo also culls collisions with each body's bounding-volume hierarchy (`bvh_aabb`),
-    which the compiler computed for the nominal finger: it is recomputed for the design's boxes,
-    or contacts with a box that moved out of its nominal bounds would be missed."""
+    The compiler derived two things from the nominal finger that C MuJoCo (not MJX) uses: each
+    body's bounding-volume hierarchy (`bvh_aabb`), which culls collisions, and `geom_sameframe`,
+    which skips the pose of a geom that shares its body's frame. Both are redone for the design's
+    boxes; stale, a box that moved out of its nominal bounds would miss its contacts."""
     m = copy.copy(scene.model)
     fields = jax.tree_util.tree_map(np.asarray, design_fields(scene, params))
     for name, value in fields.items():

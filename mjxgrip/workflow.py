@@ -149,8 +149,8 @@ def _design_dict(design: api.Design, task: TaskSpec) -> dict[str, Any]:
 def _grid_outcomes(task: TaskSpec, design: api.Design, extra: np.ndarray) -> grasp.Outcomes:
     """Host-side outcomes of one design over the grid plus `extra` perturbations (for figures).
 
-    Rolled out on C MuJoCo (all cores) whatever the task's engine: one design's ~1.5k rollouts
-    take about a second there, where an MJX engine would compile its rollouts for this shape
+    Rolled out on C MuJoCo (all cores) whatever the task's engine: one design's ~1k rollouts
+    take seconds there, where an MJX engine would compile its rollouts for this shape
     again (tens of seconds). The engines agree on >= 95 % of aligned flags (tests/test_engines).
     """
     ctx = api.task_context(task)
