@@ -183,7 +183,7 @@ def _runtime_model(task: TaskSpec):
     n = np.asarray(rt["num_templates"], np.float64)
     t = np.asarray(rt[f"{be}_s"], np.float64)
     (icpt, slope), _ = nnls(np.stack([np.ones_like(n), n], -1), t)
-    label = rt.get(f"{be}_model", {}).get("label", be)
+    label = rt[f"{be}_model"]["label"]  # measure_runtime fits one per backend
     where = "1 CPU core" if be == "opencv" else rt["device"]
     return vision.RuntimeModel(
         jnp.float32(icpt), jnp.float32(slope), label=f"{label} (measured, {where})"

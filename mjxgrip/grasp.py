@@ -273,7 +273,7 @@ def put_model(model: mujoco.MjModel, impl: str, device: Any = None) -> Any:
 
     mx = mjx.put_model(model, impl=impl, device=device)
     if impl == "warp":
-        from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+        from mujoco.mjx.third_party.mujoco_warp import OverflowType
 
         ow = mx.opt._impl
         mask = ~(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
