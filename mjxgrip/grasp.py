@@ -17,6 +17,7 @@ Shapes: D designs, P perturbations, T steps. Units: SI (m, rad, s).
 from __future__ import annotations
 
 import enum
+import functools
 import math
 import os
 from collections.abc import Callable
@@ -283,6 +284,130 @@ def put_model(model: mujoco.MjModel, impl: str, device: Any = None) -> Any:
     return mx
 
 
+def _warp_devices() -> list[str]:
+    """The Warp devices of JAX's local devices (one GPU each, or the CPU)."""
+    names = {
+        "cpu" if d.platform == "cpu" else f"cuda:{d.local_hardware_id}" for d in jax.local_devices()
+    }
+    return sorted(names)
+
+
+_PRELOADED: set[tuple] = set()
+
+
+def preload_warp_kernels(
+    model: mujoco.MjModel,
+    *,
+    batched: dict[str, int] | None = None,
+    warn_overflow: int | None = None,
+    devices: list[Any] | None = None,
+    max_workers: int | None = None,
+) -> dict[str, Any]:
+    """Compile, on `max_workers` threads (default: all cores), the MuJoCo Warp kernels that one
+    step of `model` launches.
+
+    Warp compiles a module on its first launch, one module after another: about 100 s on an
+    H100 host for the default scene with a cold kernel cache, inside the first rollout. Here a
+    dry pass of `mujoco_warp.step` records the kernels the step would launch (the launches and
+    the graph-conditional loops are replaced for the pass, so nothing runs), and `wp.force_load`
+    compiles their modules in parallel; modules already in the kernel cache load from it.
+
+    MuJoCo Warp specializes some kernels on the model's structure and options and on the
+    leading (world) size of each batched model field, so the dry pass sees the same:
+
+    Args:
+      model: the C MjModel the MJX model was put from.
+      batched: field name -> leading size of the batched model fields (the flat world count
+        for `simulate_mjx`'s design fields); None: no batched fields.
+      warn_overflow: the MJX model's `opt._impl.warn_overflow`; None: `put_model`'s.
+      devices: Warp devices; None: those of JAX's local devices.
+      max_workers: compile threads.
+
+    Returns:
+      {"warp_modules": modules loaded, "warp_preload_s": seconds}; a repeated call with the same
+      arguments does nothing and reports 0 modules.
+    """
+    import time
+
+    import warp as wp
+    from mujoco.mjx.third_party import mujoco_warp as mjw
+    from warp._src import context as wp_context
+
+    t0 = time.perf_counter()
+    devices = _warp_devices() if devices is None else devices
+    if warn_overflow is None:
+        mask = ~(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
+        warn_overflow = int(mjw.put_model(model).opt.warn_overflow & mask)
+    memo = (id(model), tuple(sorted((batched or {}).items())), warn_overflow, tuple(devices))
+    if memo in _PRELOADED:
+        return {"warp_modules": 0, "warp_preload_s": time.perf_counter() - t0}
+    count = 0
+    for device in devices:
+        dev = wp.get_device(device)
+        with wp.ScopedDevice(dev):
+            mw = mjw.put_model(model)
+            mw.opt.warn_overflow = warn_overflow
+            for name, size in (batched or {}).items():
+                field = getattr(mw, name)
+                setattr(mw, name, wp.empty((size,) + field.shape[1:], dtype=field.dtype))
+            d = mjw.make_data(model, nworld=1, naconmax=WARP_CONTACTS_PER_WORLD, njmax=WARP_NJMAX)
+        by_block_dim: dict[int, dict[int, Any]] = {}
+
+        def record(kernel, dim=None, inputs=(), outputs=(), *rest, **kwargs):
+            # wp.launch(kernel, dim, inputs, outputs, adj_inputs, adj_outputs, device, stream,
+            #           adjoint, record_tape, record_cmd, max_blocks, block_dim)
+            block_dim = kwargs.get("block_dim", rest[8] if len(rest) > 8 else None)
+            if kernel.is_generic:
+                kernel = kernel.add_overload(
+                    kernel.infer_argument_types(list(inputs) + list(outputs))
+                )
+            resolved = int(wp_context._resolve_launch_block_dim(dev, block_dim))  # noqa: B023
+            by_block_dim.setdefault(resolved, {})[id(kernel.module)] = kernel.module  # noqa: B023
+
+        def run_once_while(condition, while_body, stream=None, **kwargs):
+            while_body(**kwargs)
+
+        def run_once_if(condition, on_true=None, on_false=None, stream=None, **kwargs):
+            for branch in (on_true, on_false):
+                if branch is not None:
+                    branch(**kwargs)
+
+        patched = {
+            (wp, "launch"): record,
+            (wp, "launch_tiled"): record,
+            (wp_context, "launch"): record,
+            (wp, "capture_while"): run_once_while,
+            (wp, "capture_if"): run_once_if,
+        }
+        saved = {k: getattr(*k) for k in patched}
+        try:
+            for (mod, name), fn in patched.items():
+                setattr(mod, name, fn)
+            with wp.ScopedDevice(dev):
+                mjw.step(mw, d)
+        finally:
+            for (mod, name), fn in saved.items():
+                setattr(mod, name, fn)
+        workers = max_workers if max_workers is not None else (os.cpu_count() or 1)
+        for block_dim, modules in by_block_dim.items():
+            wp.force_load(
+                device=dev, modules=list(modules.values()), block_dim=block_dim, max_workers=workers
+            )
+        count += sum(len(m) for m in by_block_dim.values())
+    _PRELOADED.add(memo)
+    return {"warp_modules": count, "warp_preload_s": time.perf_counter() - t0}
+
+
+def batched_field_sizes(mx: Any, in_axes: Any) -> dict[str, int]:
+    """Field name -> leading size of the batched fields of a (design-)batched mjx.Model."""
+    leaves = jax.tree_util.tree_flatten_with_path(in_axes)[0]
+    out = {}
+    for path, axis in leaves:
+        field = functools.reduce(lambda obj, k: getattr(obj, k.name), path, mx)
+        out[path[-1].name] = int(field.shape[axis])
+    return out
+
+
 def make_template_data(model: mujoco.MjModel, impl: str, num_rollouts: int) -> Any:
     """An unbatched mjx.Data to start every rollout from (None for the JAX implementation, where
     each rollout makes its own). MJX-Warp sizes contact buffers over all worlds at once and
@@ -355,6 +480,14 @@ def simulate_mjx(
         # d * P + p with design (d * P + p) % D. One vmap over flat worlds with the design
         # fields repeated per world maps each world to its own design.
         fm, flat_perts, shape = flatten_worlds(mx, in_axes, perts)
+        if _is_warp(mx):
+            # Host-side, once per shape: compile the step's Warp kernels in parallel now,
+            # instead of one module after another inside the first rollout.
+            preload_warp_kernels(
+                scene.model,
+                batched=batched_field_sizes(fm, in_axes),
+                warn_overflow=int(mx.opt._impl.warn_overflow),
+            )
         with jax.named_scope("rollout"):
             snaps = jax.vmap(one, in_axes=(in_axes, 0))(fm, initial_qpos(scene, flat_perts))
         return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), snaps)

@@ -147,6 +147,40 @@ def _warp_ready() -> bool:
     return importlib.util.find_spec("warp") is not None  # Warp also runs on the CPU (LLVM)
 
 
+@pytest.mark.skipif(not _warp_ready(), reason="needs warp-lang")
+def test_warp_preload_covers_every_kernel_a_rollout_launches(short_task, monkeypatch):
+    """Tracing `simulate_mjx` on MuJoCo Warp compiles, in parallel, every Warp module that the
+    jitted rollout then launches: none is compiled or loaded inside the rollout."""
+    from warp._src import context as wp_context
+
+    sc = scene.build_scene(short_task)
+    mx = grasp.put_model(sc.model, "warp")
+    params = _designs(short_task, [short_task.finger.cutdepth_mm, 0.0])
+    bm, axes = scene.apply_designs_mjx(mx, sc, params)
+    d0 = grasp.make_template_data(sc.model, "warp", 2 * len(PERTS))
+    fn = jax.jit(lambda m, p: grasp.simulate_mjx(m, axes, sc, short_task, p, data=d0))
+    fn.lower(bm, jnp.asarray(PERTS))  # the trace preloads
+    loads, not_ready = [], []
+    load = wp_context.Module.load
+
+    def checked_load(self, device, block_dim=None, *args, **kwargs):
+        dev = wp_context.runtime.get_device(device)
+        dim = block_dim if block_dim is not None else self.options["block_dim"]
+        ready = self.execs.get((dev.context, dim))
+        loads.append(self.name)
+        if ready is None or ready.module_hash != self.get_module_hash(dim):
+            not_ready.append(self.name)
+        return load(self, device, block_dim, *args, **kwargs)
+
+    monkeypatch.setattr(wp_context.Module, "load", checked_load)
+    snaps = jax.block_until_ready(fn(bm, jnp.asarray(PERTS)))
+    assert len(set(loads)) >= 20  # the rollout did launch the step's modules
+    assert not_ready == [], not_ready
+    out = grasp.classify(sc, short_task, snaps, params.stroke)
+    held = np.isin(np.asarray(out.status), [grasp.Status.SUCCESS, grasp.Status.SLIPPED])
+    assert held.all()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "impl",

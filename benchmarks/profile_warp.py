@@ -1,0 +1,268 @@
+"""Where MuJoCo Warp spends a grasp rollout, and what the solver and collision settings cost.
+
+Runs the default task's scene natively on MuJoCo Warp (no JAX in the loop): one step is a CUDA
+graph, the control table is copied in per step, and the phase-end states are kept as the library
+keeps them. Three parts, each optional:
+
+- `compile`: the cold kernel compile in a fresh kernel cache (a subprocess per mode): `lazy`
+  (Warp's default: each module compiled on its first launch, one after another) against
+  `parallel` (`mjxgrip.grasp.preload_warp_kernels`: a dry pass records the modules one step
+  launches, then `wp.force_load` compiles them on all cores).
+- `trace`: MuJoCo Warp's event trace (GPU time per function) over the close phase.
+- `variants`: the whole schedule per setting, steps/s and the outcome of every rollout against
+  the baseline (aligned and success flags that agree, per world).
+
+Usage: python -m benchmarks.profile_warp [--worlds N] [--parts compile,trace,variants]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def _setup(worlds: int, seed: int = 0):
+    import jax
+
+    from mjxgrip import config, geometry, grasp, scene
+
+    task = config.TaskSpec()
+    sc = scene.build_scene(task)
+    perts = np.array(
+        grasp.sample_perturbations(jax.random.key(seed), task.perturb, worlds), np.float32
+    )
+    perts[0] = 0.0
+    qpos0 = np.asarray(grasp.initial_qpos(sc, perts), np.float32)
+    stroke = np.asarray(geometry.FingerParams.from_spec(task.finger).stroke)[None]
+    return task, sc, qpos0, stroke
+
+
+def _variant_model(sc, variant: dict):
+    import mujoco
+
+    m = _copy_model(sc.model)
+    for key, val in variant.items():
+        if key.startswith("opt."):
+            setattr(m.opt, key[4:], val)
+        elif key == "no_chamfer" and val:
+            for side in sc.finger_geom_ids:
+                for g in side:
+                    if "chamfer" in mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g):
+                        m.geom_contype[g] = 0
+                        m.geom_conaffinity[g] = 0
+    return m
+
+
+def _copy_model(model):
+    import copy
+
+    return copy.deepcopy(model)
+
+
+def _run(mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, graph=True):
+    """The whole schedule on len(qpos0) worlds; returns (seconds, snapshots as numpy, trace)."""
+    from mjxgrip import grasp
+
+    n = qpos0.shape[0]
+    mw = mjw.put_model(m)
+    mw.opt.warn_overflow = int(
+        mw.opt.warn_overflow & ~(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
+    )
+    for key, val in (warp_opts or {}).items():
+        setattr(mw.opt, key, val)
+    d = mjw.make_data(
+        m, nworld=n, naconmax=grasp.WARP_CONTACTS_PER_WORLD * n, njmax=grasp.WARP_NJMAX
+    )
+    wp.copy(d.qpos, wp.array(qpos0, dtype=float))
+    ctrl = grasp.control_schedule(task)
+    ctrl_dev = wp.array(
+        np.ascontiguousarray(np.broadcast_to(ctrl[:, None], (ctrl.shape[0], n, ctrl.shape[1]))),
+        dtype=float,
+    )
+    ends = grasp._phase_ends(task)
+    snaps = []
+    trace = None
+    use_graph = graph and wp.get_device().is_cuda
+    if use_graph:
+        wp.copy(d.ctrl, ctrl_dev[0])
+        with wp.ScopedCapture() as cap:
+            mjw.step(mw, d)
+        # the capture ran nothing; start again from the initial state
+        wp.copy(d.qpos, wp.array(qpos0, dtype=float))
+        d.qvel.zero_()
+        d.time.zero_()
+    wp.synchronize()
+    t0 = time.perf_counter()
+    for t in range(ctrl.shape[0]):
+        wp.copy(d.ctrl, ctrl_dev[t])
+        if trace_steps is not None and t in trace_steps:
+            from mujoco.mjx.third_party.mujoco_warp._src import warp_util
+
+            with warp_util.EventTracer() as tracer:
+                mjw.step(mw, d)
+                wp.synchronize()
+                tr = tracer.trace()
+            trace = tr if trace is None else warp_util._merge(trace, tr)
+        elif use_graph:
+            wp.capture_launch(cap.graph)
+        else:
+            mjw.step(mw, d)
+        if t in ends:
+            snaps.append(d.qpos.numpy().copy())
+    wp.synchronize()
+    secs = time.perf_counter() - t0
+    return secs, snaps, d.qvel.numpy(), d.time.numpy(), trace
+
+
+def _outcomes(sc, task, stroke, snaps, qvel, tm):
+    from mjxgrip import grasp
+
+    s = grasp.Snapshots(*(x[None] for x in snaps), qvel[None], tm[None])
+    out = grasp.classify(sc, task, s, stroke)
+    return np.asarray(out.aligned)[0], np.asarray(out.status)[0]
+
+
+def _flatten(trace: dict, prefix: str = "", out: dict | None = None) -> dict:
+    out = {} if out is None else out
+    for k, (events, sub) in trace.items():
+        name = f"{prefix}/{k}" if prefix else k
+        out[name] = out.get(name, 0.0) + float(np.sum(events))
+        _flatten(sub, name, out)
+    return out
+
+
+VARIANTS = {
+    "baseline (15/12)": ({}, {}),
+    "iterations 8": ({"opt.iterations": 8}, {}),
+    "ls_iterations 6": ({"opt.ls_iterations": 6}, {}),
+    "iterations 8, ls 6": ({"opt.iterations": 8, "opt.ls_iterations": 6}, {}),
+    "ccd_iterations 12": ({"opt.ccd_iterations": 12}, {}),
+    "no chamfer contacts": ({"no_chamfer": True}, {}),
+    "tolerance 1e-6": ({"opt.tolerance": 1e-6}, {}),
+    "ls 6, tolerance 1e-6": ({"opt.ls_iterations": 6, "opt.tolerance": 1e-6}, {}),
+    "no graph_conditional": ({}, {"graph_conditional": False}),
+}
+
+
+def part_compile(mode: str, worlds: int) -> dict:
+    """In this process (fresh kernel cache set by the caller): compile, then one step."""
+    import warp as wp
+    from mujoco.mjx.third_party import mujoco_warp as mjw
+
+    from mjxgrip import grasp
+
+    task, sc, qpos0, _ = _setup(worlds)
+    t0 = time.perf_counter()
+    if mode == "parallel":
+        info = grasp.preload_warp_kernels(sc.model, max_workers=os.cpu_count())
+    else:
+        info = {}
+    t1 = time.perf_counter()
+    mw = mjw.put_model(sc.model)
+    d = mjw.make_data(sc.model, nworld=worlds, naconmax=64 * worlds, njmax=grasp.WARP_NJMAX)
+    mjw.step(mw, d)
+    wp.synchronize()
+    t2 = time.perf_counter()
+    return {"mode": mode, "preload_s": t1 - t0, "first_step_s": t2 - t1, "total_s": t2 - t0, **info}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--worlds", type=int, default=32768)
+    ap.add_argument("--parts", default="compile,trace,variants")
+    ap.add_argument("--variants", default="")
+    ap.add_argument("--compile-modes", default="parallel,lazy")
+    ap.add_argument("--out", default="")
+    ap.add_argument("--compile-child", default="")
+    args = ap.parse_args(argv)
+    if args.compile_child:
+        print("RESULT " + json.dumps(part_compile(args.compile_child, 64)), flush=True)
+        return 0
+
+    parts = args.parts.split(",")
+    records = []
+
+    def emit(rec):
+        records.append(rec)
+        print(json.dumps(rec), flush=True)
+        if args.out:
+            with open(args.out, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+
+    if "compile" in parts:
+        for mode in args.compile_modes.split(","):
+            cache = tempfile.mkdtemp(prefix=f"wpcache_{mode}_")
+            env = dict(os.environ, WARP_CACHE_PATH=cache)
+            t0 = time.perf_counter()
+            r = subprocess.run(
+                [sys.executable, "-m", "benchmarks.profile_warp", "--compile-child", mode],
+                env=env,
+                capture_output=True,
+                text=True,
+            )
+            wall = time.perf_counter() - t0
+            line = [x for x in r.stdout.splitlines() if x.startswith("RESULT ")]
+            rec = json.loads(line[-1][7:]) if line else {"mode": mode, "error": r.stderr[-2000:]}
+            emit({"part": "compile", "process_wall_s": wall, **rec})
+            if mode == "parallel":  # the rest of this run reuses those kernels
+                os.environ["WARP_CACHE_PATH"] = cache
+
+    if "trace" not in parts and "variants" not in parts:
+        return 0
+    import warp as wp
+    from mujoco.mjx.third_party import mujoco_warp as mjw
+
+    task, sc, qpos0, stroke = _setup(args.worlds)
+    na, nc, _, _ = __import__("mjxgrip.grasp", fromlist=["x"]).phase_steps(task)
+    if "trace" in parts and wp.get_device().is_cuda:
+        steps = set(range(na + 20, na + nc, 13))
+        _, _, _, _, trace = _run(mjw, wp, _copy_model(sc.model), task, qpos0, trace_steps=steps)
+        flat = _flatten(trace)
+        per_step = {k: v / len(steps) for k, v in sorted(flat.items(), key=lambda kv: -kv[1])}
+        emit(
+            {
+                "part": "trace",
+                "worlds": args.worlds,
+                "steps_traced": len(steps),
+                "ms_per_step": per_step,
+            }
+        )
+
+    if "variants" in parts:
+        names = [v for v in args.variants.split(";") if v] or list(VARIANTS)
+        base = None
+        for name in names:
+            mopts, wopts = VARIANTS[name]
+            m = _variant_model(sc, mopts)
+            secs, snaps, qvel, tm, _ = _run(mjw, wp, m, task, qpos0, warp_opts=wopts)
+            aligned, status = _outcomes(sc, task, stroke, snaps, qvel, tm)
+            rec = {
+                "part": "variant",
+                "variant": name,
+                "worlds": args.worlds,
+                "steps": len(tm) and int(round(float(tm[0]) / task.sim.timestep_s)),
+                "run_s": secs,
+                "rollouts_per_s": args.worlds / secs,
+                "aligned": int(aligned.sum()),
+                "success": int((status == 0).sum()),
+                "sim_failures": int((status == 4).sum()),
+                "status_counts": np.bincount(status, minlength=5).tolist(),
+            }
+            if base is None:
+                base = (aligned, status)
+            else:
+                rec["aligned_agree"] = float((aligned == base[0]).mean())
+                rec["status_agree"] = float((status == base[1]).mean())
+            emit(rec)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
