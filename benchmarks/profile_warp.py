@@ -66,7 +66,7 @@ def _copy_model(model):
     return copy.deepcopy(model)
 
 
-def _run(mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, graph=True):
+def _run(mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, graph=True, sizes=None):
     """The whole schedule on len(qpos0) worlds; returns (seconds, snapshots as numpy, trace)."""
     from mjxgrip import grasp
 
@@ -77,9 +77,10 @@ def _run(mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, graph=Tru
     )
     for key, val in (warp_opts or {}).items():
         setattr(mw.opt, key, val)
-    d = mjw.make_data(
-        m, nworld=n, naconmax=grasp.WARP_CONTACTS_PER_WORLD * n, njmax=grasp.WARP_NJMAX
-    )
+    sizes = sizes or {}
+    per_world = sizes.get("contacts_per_world", grasp.WARP_CONTACTS_PER_WORLD)
+    njmax = sizes.get("njmax", grasp.WARP_NJMAX)
+    d = mjw.make_data(m, nworld=n, naconmax=per_world * n, njmax=njmax)
     wp.copy(d.qpos, wp.array(qpos0, dtype=float))
     ctrl = grasp.control_schedule(task)
     ctrl_dev = wp.array(
@@ -88,6 +89,7 @@ def _run(mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, graph=Tru
     )
     ends = grasp._phase_ends(task)
     snaps = []
+    peaks: dict = {}
     trace = None
     use_graph = graph and wp.get_device().is_cuda
     if use_graph:
@@ -116,9 +118,14 @@ def _run(mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, graph=Tru
             mjw.step(mw, d)
         if t in ends:
             snaps.append(d.qpos.numpy().copy())
+            # buffer use at the phase ends (host reads; excluded from nothing, a few ms)
+            peaks["max_nacon_per_world"] = max(
+                peaks.get("max_nacon_per_world", 0), float(d.nacon.numpy()[0]) / n
+            )
+            peaks["max_nefc"] = max(peaks.get("max_nefc", 0), int(d.nefc.numpy().max()))
     wp.synchronize()
     secs = time.perf_counter() - t0
-    return secs, snaps, d.qvel.numpy(), d.time.numpy(), trace
+    return secs, snaps, d.qvel.numpy(), d.time.numpy(), trace, peaks
 
 
 def _outcomes(sc, task, stroke, snaps, qvel, tm):
@@ -148,6 +155,7 @@ VARIANTS = {
     "tolerance 1e-6": ({"opt.tolerance": 1e-6}, {}),
     "ls 6, tolerance 1e-6": ({"opt.ls_iterations": 6, "opt.tolerance": 1e-6}, {}),
     "no graph_conditional": ({}, {"graph_conditional": False}),
+    "njmax 128, 32 contacts/world": ({}, {}, {"njmax": 128, "contacts_per_world": 32}),
 }
 
 
@@ -223,7 +231,7 @@ def main(argv=None) -> int:
     na, nc, _, _ = __import__("mjxgrip.grasp", fromlist=["x"]).phase_steps(task)
     if "trace" in parts and wp.get_device().is_cuda:
         steps = set(range(na + 20, na + nc, 13))
-        _, _, _, _, trace = _run(mjw, wp, _copy_model(sc.model), task, qpos0, trace_steps=steps)
+        _, _, _, _, trace, _ = _run(mjw, wp, _copy_model(sc.model), task, qpos0, trace_steps=steps)
         flat = _flatten(trace)
         per_step = {k: v / len(steps) for k, v in sorted(flat.items(), key=lambda kv: -kv[1])}
         emit(
@@ -239,9 +247,11 @@ def main(argv=None) -> int:
         names = [v for v in args.variants.split(";") if v] or list(VARIANTS)
         base = None
         for name in names:
-            mopts, wopts = VARIANTS[name]
+            mopts, wopts, *sizes = VARIANTS[name]
             m = _variant_model(sc, mopts)
-            secs, snaps, qvel, tm, _ = _run(mjw, wp, m, task, qpos0, warp_opts=wopts)
+            secs, snaps, qvel, tm, _, peaks = _run(
+                mjw, wp, m, task, qpos0, warp_opts=wopts, sizes=sizes[0] if sizes else None
+            )
             aligned, status = _outcomes(sc, task, stroke, snaps, qvel, tm)
             rec = {
                 "part": "variant",
@@ -254,6 +264,7 @@ def main(argv=None) -> int:
                 "success": int((status == 0).sum()),
                 "sim_failures": int((status == 4).sum()),
                 "status_counts": np.bincount(status, minlength=5).tolist(),
+                **peaks,
             }
             if base is None:
                 base = (aligned, status)
