@@ -20,6 +20,7 @@ import enum
 import functools
 import math
 import os
+import threading
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -292,7 +293,72 @@ def _warp_devices() -> list[str]:
     return sorted(names)
 
 
+def _dry_step_modules(step: Callable[[], None], dev: Any) -> dict[int, list[Any]]:
+    """Run `step` with Warp's launches recorded instead of run (this thread only) and each
+    graph-conditional loop or branch body called once; returns block_dim -> modules."""
+    import warp as wp
+    from warp._src import context as wp_context
+
+    owner = threading.get_ident()
+    found: dict[int, dict[int, Any]] = {}
+    real = {
+        (wp, "launch"): wp.launch,
+        (wp, "launch_tiled"): wp.launch_tiled,
+        (wp_context, "launch"): wp_context.launch,
+        (wp, "capture_while"): wp.capture_while,
+        (wp, "capture_if"): wp.capture_if,
+    }
+
+    def record(key):
+        def launch(kernel, dim=None, inputs=(), outputs=(), *rest, **kwargs):
+            if threading.get_ident() != owner:  # a real launch from another thread
+                return real[key](kernel, dim, inputs, outputs, *rest, **kwargs)
+            # wp.launch(kernel, dim, inputs, outputs, adj_inputs, adj_outputs, device, stream,
+            #           adjoint, record_tape, record_cmd, max_blocks, block_dim)
+            block_dim = kwargs.get("block_dim", rest[8] if len(rest) > 8 else None)
+            if kernel.is_generic:
+                kernel = kernel.add_overload(
+                    kernel.infer_argument_types(list(inputs) + list(outputs))
+                )
+            resolved = int(wp_context._resolve_launch_block_dim(dev, block_dim))
+            found.setdefault(resolved, {})[id(kernel.module)] = kernel.module
+            return None
+
+        return launch
+
+    def run_once_while(condition, while_body, stream=None, **kwargs):
+        if threading.get_ident() != owner:
+            return real[wp, "capture_while"](condition, while_body, stream, **kwargs)
+        while_body(**kwargs)
+        return None
+
+    def run_once_if(condition, on_true=None, on_false=None, stream=None, **kwargs):
+        if threading.get_ident() != owner:
+            return real[wp, "capture_if"](condition, on_true, on_false, stream, **kwargs)
+        for branch in (on_true, on_false):
+            if branch is not None:
+                branch(**kwargs)
+        return None
+
+    patched = {
+        (wp, "launch"): record((wp, "launch")),
+        (wp, "launch_tiled"): record((wp, "launch_tiled")),
+        (wp_context, "launch"): record((wp_context, "launch")),
+        (wp, "capture_while"): run_once_while,
+        (wp, "capture_if"): run_once_if,
+    }
+    try:
+        for (mod, name), fn in patched.items():
+            setattr(mod, name, fn)
+        step()
+    finally:
+        for (mod, name), fn in real.items():
+            setattr(mod, name, fn)
+    return {dim: list(mods.values()) for dim, mods in found.items()}
+
+
 _PRELOADED: set[tuple] = set()
+_PRELOAD_LOCK = threading.Lock()
 
 
 def preload_warp_kernels(
@@ -331,7 +397,6 @@ def preload_warp_kernels(
 
     import warp as wp
     from mujoco.mjx.third_party import mujoco_warp as mjw
-    from warp._src import context as wp_context
 
     t0 = time.perf_counter()
     devices = _warp_devices() if devices is None else devices
@@ -339,62 +404,27 @@ def preload_warp_kernels(
         mask = ~(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
         warn_overflow = int(mjw.put_model(model).opt.warn_overflow & mask)
     memo = (id(model), tuple(sorted((batched or {}).items())), warn_overflow, tuple(devices))
-    if memo in _PRELOADED:
-        return {"warp_modules": 0, "warp_preload_s": time.perf_counter() - t0}
+    workers = max_workers if max_workers is not None else (os.cpu_count() or 1)
     count = 0
-    for device in devices:
-        dev = wp.get_device(device)
-        with wp.ScopedDevice(dev):
-            mw = mjw.put_model(model)
-            mw.opt.warn_overflow = warn_overflow
-            for name, size in (batched or {}).items():
-                field = getattr(mw, name)
-                setattr(mw, name, wp.empty((size,) + field.shape[1:], dtype=field.dtype))
-            d = mjw.make_data(model, nworld=1, naconmax=WARP_CONTACTS_PER_WORLD, njmax=WARP_NJMAX)
-        by_block_dim: dict[int, dict[int, Any]] = {}
-
-        def record(kernel, dim=None, inputs=(), outputs=(), *rest, **kwargs):
-            # wp.launch(kernel, dim, inputs, outputs, adj_inputs, adj_outputs, device, stream,
-            #           adjoint, record_tape, record_cmd, max_blocks, block_dim)
-            block_dim = kwargs.get("block_dim", rest[8] if len(rest) > 8 else None)
-            if kernel.is_generic:
-                kernel = kernel.add_overload(
-                    kernel.infer_argument_types(list(inputs) + list(outputs))
-                )
-            resolved = int(wp_context._resolve_launch_block_dim(dev, block_dim))  # noqa: B023
-            by_block_dim.setdefault(resolved, {})[id(kernel.module)] = kernel.module  # noqa: B023
-
-        def run_once_while(condition, while_body, stream=None, **kwargs):
-            while_body(**kwargs)
-
-        def run_once_if(condition, on_true=None, on_false=None, stream=None, **kwargs):
-            for branch in (on_true, on_false):
-                if branch is not None:
-                    branch(**kwargs)
-
-        patched = {
-            (wp, "launch"): record,
-            (wp, "launch_tiled"): record,
-            (wp_context, "launch"): record,
-            (wp, "capture_while"): run_once_while,
-            (wp, "capture_if"): run_once_if,
-        }
-        saved = {k: getattr(*k) for k in patched}
-        try:
-            for (mod, name), fn in patched.items():
-                setattr(mod, name, fn)
+    with _PRELOAD_LOCK:
+        if memo in _PRELOADED:
+            return {"warp_modules": 0, "warp_preload_s": time.perf_counter() - t0}
+        for device in devices:
+            dev = wp.get_device(device)
             with wp.ScopedDevice(dev):
-                mjw.step(mw, d)
-        finally:
-            for (mod, name), fn in saved.items():
-                setattr(mod, name, fn)
-        workers = max_workers if max_workers is not None else (os.cpu_count() or 1)
-        for block_dim, modules in by_block_dim.items():
-            wp.force_load(
-                device=dev, modules=list(modules.values()), block_dim=block_dim, max_workers=workers
-            )
-        count += sum(len(m) for m in by_block_dim.values())
-    _PRELOADED.add(memo)
+                mw = mjw.put_model(model)
+                mw.opt.warn_overflow = warn_overflow
+                for name, size in (batched or {}).items():
+                    field = getattr(mw, name)
+                    setattr(mw, name, wp.empty((size,) + field.shape[1:], dtype=field.dtype))
+                d = mjw.make_data(
+                    model, nworld=1, naconmax=WARP_CONTACTS_PER_WORLD, njmax=WARP_NJMAX
+                )
+                by_block_dim = _dry_step_modules(lambda: mjw.step(mw, d), dev)  # noqa: B023
+            for block_dim, modules in by_block_dim.items():
+                wp.force_load(device=dev, modules=modules, block_dim=block_dim, max_workers=workers)
+            count += sum(len(m) for m in by_block_dim.values())
+        _PRELOADED.add(memo)
     return {"warp_modules": count, "warp_preload_s": time.perf_counter() - t0}
 
 
