@@ -27,6 +27,8 @@ import time
 
 import numpy as np
 
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # leave the GPU to Warp
+
 
 def _setup(worlds: int, seed: int = 0):
     import jax

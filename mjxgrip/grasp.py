@@ -262,8 +262,8 @@ def simulate_c(
     )
 
 
-WARP_CONTACTS_PER_WORLD = 64  # naconmax per rollout for MJX-Warp (14 box-part pairs + table)
-WARP_NJMAX = 256  # constraint rows per rollout for MJX-Warp
+WARP_CONTACTS_PER_WORLD = 32  # naconmax per rollout for MJX-Warp (a pool shared by all worlds)
+WARP_NJMAX = 128  # constraint rows per rollout for MJX-Warp (at most 55 seen, 67 in C)
 
 
 def put_model(model: mujoco.MjModel, impl: str, device: Any = None) -> Any:
