@@ -428,6 +428,32 @@ def preload_warp_kernels(
     return {"warp_modules": count, "warp_preload_s": time.perf_counter() - t0}
 
 
+WARP_GRAPH_CACHE = 4
+
+
+def limit_warp_graph_cache(limit: int = WARP_GRAPH_CACHE) -> int:
+    """Keep at most `limit` CUDA graphs per MJX-Warp FFI call (Warp's default is 32).
+
+    Warp captures one graph per set of buffer addresses that XLA hands the call, and a graph
+    keeps the scratch memory its step allocated (the convex-collision buffers alone took
+    4.5 GB for 32768 worlds at 64 contacts per world). XLA's addresses change from one call of a jitted rollout to the
+    next, so 32 cached graphs of a 32768-world step outgrew the GPU memory that JAX's
+    preallocation leaves to Warp (out of memory at generation 12 of the default task). A
+    rollout's scan alternates between two buffer sets, so a few graphs suffice; older ones
+    are re-captured when needed (milliseconds). Applies to the FFI calls traced so far.
+
+    Returns:
+      the number of FFI calls limited.
+    """
+    from mujoco.mjx.warp import ffi
+
+    registry = getattr(ffi, "_JAX_CALLABLE_VARIADIC_TUPLE_REGISTRY", {})
+    for call in registry.values():
+        if call.graph_cache_max is None or call.graph_cache_max > limit:
+            call.graph_cache_max = limit
+    return len(registry)
+
+
 def batched_field_sizes(mx: Any, in_axes: Any) -> dict[str, int]:
     """Field name -> leading size of the batched fields of a (design-)batched mjx.Model."""
     leaves = jax.tree_util.tree_flatten_with_path(in_axes)[0]
@@ -520,6 +546,8 @@ def simulate_mjx(
             )
         with jax.named_scope("rollout"):
             snaps = jax.vmap(one, in_axes=(in_axes, 0))(fm, initial_qpos(scene, flat_perts))
+        if _is_warp(mx):
+            limit_warp_graph_cache()
         return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), snaps)
 
     pert_axis = 0 if perts.ndim == 3 else None

@@ -176,6 +176,11 @@ def test_warp_preload_covers_every_kernel_a_rollout_launches(short_task, monkeyp
     snaps = jax.block_until_ready(fn(bm, jnp.asarray(PERTS)))
     assert len(set(loads)) >= 20  # the rollout did launch the step's modules
     assert not_ready == [], not_ready
+    # and each of the rollout's FFI calls keeps few CUDA graphs (their scratch memory)
+    from mujoco.mjx.warp import ffi
+
+    calls = list(ffi._JAX_CALLABLE_VARIADIC_TUPLE_REGISTRY.values())
+    assert calls and all(c.graph_cache_max <= grasp.WARP_GRAPH_CACHE for c in calls)
     out = grasp.classify(sc, short_task, snaps, params.stroke)
     held = np.isin(np.asarray(out.status), [grasp.Status.SUCCESS, grasp.Status.SLIPPED])
     assert held.all()
