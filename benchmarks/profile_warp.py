@@ -2,17 +2,16 @@
 
 Runs the default task's scene natively on MuJoCo Warp (no JAX in the loop): one step is a CUDA
 graph, the control table is copied in per step, and the phase-end states are kept as the library
-keeps them. Three parts, each optional:
+keeps them. Two parts:
 
-- `compile`: the cold kernel compile in a fresh kernel cache (a subprocess per mode): `lazy`
-  (Warp's default: each module compiled on its first launch, one after another) against
-  `parallel` (`mjxgrip.grasp.preload_warp_kernels`: a dry pass records the modules one step
-  launches, then `wp.force_load` compiles them on all cores).
-- `trace`: MuJoCo Warp's event trace (GPU time per function) over the close phase.
+- `trace`: MuJoCo Warp's event trace (GPU time per function) over the close phase. Tracing
+  runs the step without its CUDA graph and its solver loop from the host, so the absolute
+  times are several times the graph's; the shares are what it is for.
 - `variants`: the whole schedule per setting, steps/s and the outcome of every rollout against
-  the baseline (aligned and success flags that agree, per world).
+  the baseline (aligned and success flags that agree, per world), with the peak contacts per
+  world and constraint rows seen at the phase ends.
 
-Usage: python -m benchmarks.profile_warp [--worlds N] [--parts compile,trace,variants]
+Usage: python -m benchmarks.profile_warp [--worlds N] [--parts trace,variants] [--variants A;B]
 """
 
 from __future__ import annotations
@@ -20,9 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
-import tempfile
 import time
 
 import numpy as np
@@ -69,7 +66,11 @@ def _copy_model(model):
 
 
 def _run(mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, graph=True, sizes=None):
-    """The whole schedule on len(qpos0) worlds; returns (seconds, snapshots as numpy, trace)."""
+    """The whole schedule on len(qpos0) worlds.
+
+    Returns:
+      (seconds, phase-end qpos list, final qvel, final time, event trace or None, peaks).
+    """
     from mjxgrip import grasp
 
     n = qpos0.shape[0]
@@ -120,7 +121,7 @@ def _run(mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, graph=Tru
             mjw.step(mw, d)
         if t in ends:
             snaps.append(d.qpos.numpy().copy())
-            # buffer use at the phase ends (host reads; excluded from nothing, a few ms)
+            # buffer use at the phase ends (three host reads inside the timed loop)
             peaks["max_nacon_per_world"] = max(
                 peaks.get("max_nacon_per_world", 0), float(d.nacon.numpy()[0]) / n
             )
@@ -161,76 +162,28 @@ VARIANTS = {
 }
 
 
-def part_compile(mode: str, worlds: int) -> dict:
-    """In this process (fresh kernel cache set by the caller): compile, then one step."""
-    import warp as wp
-    from mujoco.mjx.third_party import mujoco_warp as mjw
-
-    from mjxgrip import grasp
-
-    task, sc, qpos0, _ = _setup(worlds)
-    t0 = time.perf_counter()
-    if mode == "parallel":
-        info = grasp.preload_warp_kernels(sc.model, max_workers=os.cpu_count())
-    else:
-        info = {}
-    t1 = time.perf_counter()
-    mw = mjw.put_model(sc.model)
-    d = mjw.make_data(sc.model, nworld=worlds, naconmax=64 * worlds, njmax=grasp.WARP_NJMAX)
-    mjw.step(mw, d)
-    wp.synchronize()
-    t2 = time.perf_counter()
-    return {"mode": mode, "preload_s": t1 - t0, "first_step_s": t2 - t1, "total_s": t2 - t0, **info}
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--worlds", type=int, default=32768)
-    ap.add_argument("--parts", default="compile,trace,variants")
+    ap.add_argument("--parts", default="trace,variants")
     ap.add_argument("--variants", default="")
-    ap.add_argument("--compile-modes", default="parallel,lazy")
     ap.add_argument("--out", default="")
-    ap.add_argument("--compile-child", default="")
     args = ap.parse_args(argv)
-    if args.compile_child:
-        print("RESULT " + json.dumps(part_compile(args.compile_child, 64)), flush=True)
-        return 0
-
     parts = args.parts.split(",")
-    records = []
 
     def emit(rec):
-        records.append(rec)
         print(json.dumps(rec), flush=True)
         if args.out:
             with open(args.out, "a") as f:
                 f.write(json.dumps(rec) + "\n")
 
-    if "compile" in parts:
-        for mode in args.compile_modes.split(","):
-            cache = tempfile.mkdtemp(prefix=f"wpcache_{mode}_")
-            env = dict(os.environ, WARP_CACHE_PATH=cache)
-            t0 = time.perf_counter()
-            r = subprocess.run(
-                [sys.executable, "-m", "benchmarks.profile_warp", "--compile-child", mode],
-                env=env,
-                capture_output=True,
-                text=True,
-            )
-            wall = time.perf_counter() - t0
-            line = [x for x in r.stdout.splitlines() if x.startswith("RESULT ")]
-            rec = json.loads(line[-1][7:]) if line else {"mode": mode, "error": r.stderr[-2000:]}
-            emit({"part": "compile", "process_wall_s": wall, **rec})
-            if mode == "parallel":  # the rest of this run reuses those kernels
-                os.environ["WARP_CACHE_PATH"] = cache
-
-    if "trace" not in parts and "variants" not in parts:
-        return 0
     import warp as wp
     from mujoco.mjx.third_party import mujoco_warp as mjw
 
+    from mjxgrip import grasp
+
     task, sc, qpos0, stroke = _setup(args.worlds)
-    na, nc, _, _ = __import__("mjxgrip.grasp", fromlist=["x"]).phase_steps(task)
+    na, nc, _, _ = grasp.phase_steps(task)
     if "trace" in parts and wp.get_device().is_cuda:
         steps = set(range(na + 20, na + nc, 13))
         _, _, _, _, trace, _ = _run(mjw, wp, _copy_model(sc.model), task, qpos0, trace_steps=steps)
@@ -259,12 +212,12 @@ def main(argv=None) -> int:
                 "part": "variant",
                 "variant": name,
                 "worlds": args.worlds,
-                "steps": len(tm) and int(round(float(tm[0]) / task.sim.timestep_s)),
+                "steps": int(round(float(tm[0]) / task.sim.timestep_s)),
                 "run_s": secs,
                 "rollouts_per_s": args.worlds / secs,
                 "aligned": int(aligned.sum()),
-                "success": int((status == 0).sum()),
-                "sim_failures": int((status == 4).sum()),
+                "success": int((status == grasp.Status.SUCCESS).sum()),
+                "sim_failures": int((status == grasp.Status.SIM_FAILURE).sum()),
                 "status_counts": np.bincount(status, minlength=5).tolist(),
                 **peaks,
             }

@@ -17,10 +17,8 @@ Shapes: D designs, P perturbations, T steps. Units: SI (m, rad, s).
 from __future__ import annotations
 
 import enum
-import functools
 import math
 import os
-import threading
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -262,8 +260,12 @@ def simulate_c(
     )
 
 
-WARP_CONTACTS_PER_WORLD = 32  # naconmax per rollout for MJX-Warp (a pool shared by all worlds)
-WARP_NJMAX = 128  # constraint rows per rollout for MJX-Warp (at most 55 seen, 67 in C)
+# naconmax per rollout for MJX-Warp: one pool shared by all worlds (12.6 used on average by
+# 32768 default-design rollouts; no overflow in a 30-generation default-task run)
+WARP_CONTACTS_PER_WORLD = 32
+# constraint rows per rollout for MJX-Warp: 128 overflowed for designs the optimizer explores
+# (the default design needs at most 55, 67 in C MuJoCo)
+WARP_NJMAX = 256
 
 
 def put_model(model: mujoco.MjModel, impl: str, device: Any = None) -> Any:
@@ -285,162 +287,21 @@ def put_model(model: mujoco.MjModel, impl: str, device: Any = None) -> Any:
     return mx
 
 
-def _warp_devices() -> list[str]:
-    """The Warp devices of JAX's local devices (one GPU each, or the CPU)."""
-    names = {
-        "cpu" if d.platform == "cpu" else f"cuda:{d.local_hardware_id}" for d in jax.local_devices()
-    }
-    return sorted(names)
-
-
-def _dry_step_modules(step: Callable[[], None], dev: Any) -> dict[int, list[Any]]:
-    """Run `step` with Warp's launches recorded instead of run (this thread only) and each
-    graph-conditional loop or branch body called once; returns block_dim -> modules."""
-    import warp as wp
-    from warp._src import context as wp_context
-
-    owner = threading.get_ident()
-    found: dict[int, dict[int, Any]] = {}
-    real = {
-        (wp, "launch"): wp.launch,
-        (wp, "launch_tiled"): wp.launch_tiled,
-        (wp_context, "launch"): wp_context.launch,
-        (wp, "capture_while"): wp.capture_while,
-        (wp, "capture_if"): wp.capture_if,
-    }
-
-    def record(key):
-        def launch(kernel, dim=None, inputs=(), outputs=(), *rest, **kwargs):
-            if threading.get_ident() != owner:  # a real launch from another thread
-                return real[key](kernel, dim, inputs, outputs, *rest, **kwargs)
-            # wp.launch(kernel, dim, inputs, outputs, adj_inputs, adj_outputs, device, stream,
-            #           adjoint, record_tape, record_cmd, max_blocks, block_dim)
-            block_dim = kwargs.get("block_dim", rest[8] if len(rest) > 8 else None)
-            if kernel.is_generic:
-                kernel = kernel.add_overload(
-                    kernel.infer_argument_types(list(inputs) + list(outputs))
-                )
-            resolved = int(wp_context._resolve_launch_block_dim(dev, block_dim))
-            found.setdefault(resolved, {})[id(kernel.module)] = kernel.module
-            return None
-
-        return launch
-
-    def run_once_while(condition, while_body, stream=None, **kwargs):
-        if threading.get_ident() != owner:
-            return real[wp, "capture_while"](condition, while_body, stream, **kwargs)
-        while_body(**kwargs)
-        return None
-
-    def run_once_if(condition, on_true=None, on_false=None, stream=None, **kwargs):
-        if threading.get_ident() != owner:
-            return real[wp, "capture_if"](condition, on_true, on_false, stream, **kwargs)
-        for branch in (on_true, on_false):
-            if branch is not None:
-                branch(**kwargs)
-        return None
-
-    patched = {
-        (wp, "launch"): record((wp, "launch")),
-        (wp, "launch_tiled"): record((wp, "launch_tiled")),
-        (wp_context, "launch"): record((wp_context, "launch")),
-        (wp, "capture_while"): run_once_while,
-        (wp, "capture_if"): run_once_if,
-    }
-    try:
-        for (mod, name), fn in patched.items():
-            setattr(mod, name, fn)
-        step()
-    finally:
-        for (mod, name), fn in real.items():
-            setattr(mod, name, fn)
-    return {dim: list(mods.values()) for dim, mods in found.items()}
-
-
-_PRELOADED: set[tuple] = set()
-_PRELOAD_LOCK = threading.Lock()
-
-
-def preload_warp_kernels(
-    model: mujoco.MjModel,
-    *,
-    batched: dict[str, int] | None = None,
-    warn_overflow: int | None = None,
-    devices: list[Any] | None = None,
-    max_workers: int | None = None,
-) -> dict[str, Any]:
-    """Compile, on `max_workers` threads (default: all cores), the MuJoCo Warp kernels that one
-    step of `model` launches.
-
-    Warp compiles a module on its first launch, one module after another: about 100 s on an
-    H100 host for the default scene with a cold kernel cache, inside the first rollout. Here a
-    dry pass of `mujoco_warp.step` records the kernels the step would launch (the launches and
-    the graph-conditional loops are replaced for the pass, so nothing runs), and `wp.force_load`
-    compiles their modules in parallel; modules already in the kernel cache load from it.
-
-    MuJoCo Warp specializes some kernels on the model's structure and options and on the
-    leading (world) size of each batched model field, so the dry pass sees the same:
-
-    Args:
-      model: the C MjModel the MJX model was put from.
-      batched: field name -> leading size of the batched model fields (the flat world count
-        for `simulate_mjx`'s design fields); None: no batched fields.
-      warn_overflow: the MJX model's `opt._impl.warn_overflow`; None: `put_model`'s.
-      devices: Warp devices; None: those of JAX's local devices.
-      max_workers: compile threads.
-
-    Returns:
-      {"warp_modules": modules loaded, "warp_preload_s": seconds}; a repeated call with the same
-      arguments does nothing and reports 0 modules.
-    """
-    import time
-
-    import warp as wp
-    from mujoco.mjx.third_party import mujoco_warp as mjw
-
-    t0 = time.perf_counter()
-    devices = _warp_devices() if devices is None else devices
-    if warn_overflow is None:
-        mask = ~(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
-        warn_overflow = int(mjw.put_model(model).opt.warn_overflow & mask)
-    memo = (id(model), tuple(sorted((batched or {}).items())), warn_overflow, tuple(devices))
-    workers = max_workers if max_workers is not None else (os.cpu_count() or 1)
-    count = 0
-    with _PRELOAD_LOCK:
-        if memo in _PRELOADED:
-            return {"warp_modules": 0, "warp_preload_s": time.perf_counter() - t0}
-        for device in devices:
-            dev = wp.get_device(device)
-            with wp.ScopedDevice(dev):
-                mw = mjw.put_model(model)
-                mw.opt.warn_overflow = warn_overflow
-                for name, size in (batched or {}).items():
-                    field = getattr(mw, name)
-                    setattr(mw, name, wp.empty((size,) + field.shape[1:], dtype=field.dtype))
-                d = mjw.make_data(
-                    model, nworld=1, naconmax=WARP_CONTACTS_PER_WORLD, njmax=WARP_NJMAX
-                )
-                by_block_dim = _dry_step_modules(lambda: mjw.step(mw, d), dev)  # noqa: B023
-            for block_dim, modules in by_block_dim.items():
-                wp.force_load(device=dev, modules=modules, block_dim=block_dim, max_workers=workers)
-            count += sum(len(m) for m in by_block_dim.values())
-        _PRELOADED.add(memo)
-    return {"warp_modules": count, "warp_preload_s": time.perf_counter() - t0}
-
-
 WARP_GRAPH_CACHE = 4
 
 
 def limit_warp_graph_cache(limit: int = WARP_GRAPH_CACHE) -> int:
     """Keep at most `limit` CUDA graphs per MJX-Warp FFI call (Warp's default is 32).
 
-    Warp captures one graph per set of buffer addresses that XLA hands the call, and a graph
-    keeps the scratch memory its step allocated (the convex-collision buffers alone took
-    4.5 GB for 32768 worlds at 64 contacts per world). XLA's addresses change from one call of a jitted rollout to the
-    next, so 32 cached graphs of a 32768-world step outgrew the GPU memory that JAX's
-    preallocation leaves to Warp (out of memory at generation 12 of the default task). A
-    rollout's scan alternates between two buffer sets, so a few graphs suffice; older ones
-    are re-captured when needed (milliseconds). Applies to the FFI calls traced so far.
+    Warp captures one CUDA graph per set of buffer addresses that XLA passes to the call and
+    keeps up to 32 of them; each graph holds the scratch memory that its step allocated while
+    it was captured (the convex-collision buffers of one step: 4.5 GB for 32768 worlds at 64
+    contacts per world). With the default cache, the default task's optimization on one H100
+    ran out of GPU memory at generation 12 (Warp gets what JAX's preallocation leaves); with 4
+    it ran all 30 generations at the same seconds per generation (in a run that also had half
+    the constraint rows, since found too few). An evicted graph is captured again if its
+    addresses recur. Applies to the FFI calls traced so far (call it after tracing a rollout;
+    `simulate_mjx` does).
 
     Returns:
       the number of FFI calls limited.
@@ -452,16 +313,6 @@ def limit_warp_graph_cache(limit: int = WARP_GRAPH_CACHE) -> int:
         if call.graph_cache_max is None or call.graph_cache_max > limit:
             call.graph_cache_max = limit
     return len(registry)
-
-
-def batched_field_sizes(mx: Any, in_axes: Any) -> dict[str, int]:
-    """Field name -> leading size of the batched fields of a (design-)batched mjx.Model."""
-    leaves = jax.tree_util.tree_flatten_with_path(in_axes)[0]
-    out = {}
-    for path, axis in leaves:
-        field = functools.reduce(lambda obj, k: getattr(obj, k.name), path, mx)
-        out[path[-1].name] = int(field.shape[axis])
-    return out
 
 
 def make_template_data(model: mujoco.MjModel, impl: str, num_rollouts: int) -> Any:
@@ -536,14 +387,6 @@ def simulate_mjx(
         # d * P + p with design (d * P + p) % D. One vmap over flat worlds with the design
         # fields repeated per world maps each world to its own design.
         fm, flat_perts, shape = flatten_worlds(mx, in_axes, perts)
-        if _is_warp(mx):
-            # Host-side, once per shape: compile the step's Warp kernels in parallel now,
-            # instead of one module after another inside the first rollout.
-            preload_warp_kernels(
-                scene.model,
-                batched=batched_field_sizes(fm, in_axes),
-                warn_overflow=int(mx.opt._impl.warn_overflow),
-            )
         with jax.named_scope("rollout"):
             snaps = jax.vmap(one, in_axes=(in_axes, 0))(fm, initial_qpos(scene, flat_perts))
         if _is_warp(mx):

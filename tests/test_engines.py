@@ -148,10 +148,11 @@ def _warp_ready() -> bool:
 
 
 @pytest.mark.skipif(not _warp_ready(), reason="needs warp-lang")
-def test_warp_preload_covers_every_kernel_a_rollout_launches(short_task, monkeypatch):
-    """Tracing `simulate_mjx` on MuJoCo Warp compiles, in parallel, every Warp module that the
-    jitted rollout then launches: none is compiled or loaded inside the rollout."""
-    from warp._src import context as wp_context
+def test_warp_rollout_keeps_few_cuda_graphs(short_task):
+    """Each of an MJX-Warp rollout's FFI calls keeps at most WARP_GRAPH_CACHE CUDA graphs
+    (each holds its step's scratch memory; Warp's default of 32 ran a GPU out of memory), and
+    the rollout still holds the part."""
+    from mujoco.mjx.warp import ffi
 
     sc = scene.build_scene(short_task)
     mx = grasp.put_model(sc.model, "warp")
@@ -159,26 +160,7 @@ def test_warp_preload_covers_every_kernel_a_rollout_launches(short_task, monkeyp
     bm, axes = scene.apply_designs_mjx(mx, sc, params)
     d0 = grasp.make_template_data(sc.model, "warp", 2 * len(PERTS))
     fn = jax.jit(lambda m, p: grasp.simulate_mjx(m, axes, sc, short_task, p, data=d0))
-    fn.lower(bm, jnp.asarray(PERTS))  # the trace preloads
-    loads, not_ready = [], []
-    load = wp_context.Module.load
-
-    def checked_load(self, device, block_dim=None, *args, **kwargs):
-        dev = wp_context.runtime.get_device(device)
-        dim = block_dim if block_dim is not None else self.options["block_dim"]
-        ready = self.execs.get((dev.context, dim))
-        loads.append(self.name)
-        if ready is None or ready.module_hash != self.get_module_hash(dim):
-            not_ready.append(self.name)
-        return load(self, device, block_dim, *args, **kwargs)
-
-    monkeypatch.setattr(wp_context.Module, "load", checked_load)
     snaps = jax.block_until_ready(fn(bm, jnp.asarray(PERTS)))
-    assert len(set(loads)) >= 20  # the rollout did launch the step's modules
-    assert not_ready == [], not_ready
-    # and each of the rollout's FFI calls keeps few CUDA graphs (their scratch memory)
-    from mujoco.mjx.warp import ffi
-
     calls = list(ffi._JAX_CALLABLE_VARIADIC_TUPLE_REGISTRY.values())
     assert calls and all(c.graph_cache_max <= grasp.WARP_GRAPH_CACHE for c in calls)
     out = grasp.classify(sc, short_task, snaps, params.stroke)
