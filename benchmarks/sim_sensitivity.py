@@ -1,0 +1,83 @@
+"""How much the solver caps and the grasp schedule change the outcome, on C MuJoCo (the oracle).
+
+The default task's V-groove and flat finger over its 495-grasp grid plus 600 uniform draws;
+each variant changes one SimSpec field and reports the aligned rate, the status counts and the
+share of grasps whose aligned flag and status equal the default settings'. A setting that
+only saves time must leave them unchanged.
+
+Usage: python -m benchmarks.sim_sensitivity [--variants base,it8,...] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+
+import jax
+import numpy as np
+
+from mjxgrip import config, geometry, grasp, scene
+
+VARIANTS = {
+    "base": {},
+    "it8": {"iterations": 8},
+    "it10": {"iterations": 10},
+    "ls6": {"ls_iterations": 6},
+    "hold0.1": {"hold_s": 0.1},
+    "lift0.2": {"lift_s": 0.2},
+    "approach0.04": {"approach_s": 0.04},
+    "close0.2": {"close_s": 0.2},
+}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--out", default="")
+    args = ap.parse_args(argv)
+    base = config.TaskSpec()
+    grid, shape = grasp.grid_perturbations(base.perturb)
+    uniform = np.array(grasp.sample_perturbations(jax.random.key(1), base.perturb, 600))
+    perts = np.concatenate([grid, uniform]).astype(np.float32)
+    centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
+    ref = None
+    for name in args.variants.split(","):
+        sim = dataclasses.replace(base.sim, **VARIANTS[name])
+        task = dataclasses.replace(base, sim=sim)
+        sc = scene.build_scene(task)
+        ps = [
+            geometry.FingerParams.from_spec(dataclasses.replace(task.finger, cutdepth_mm=c))
+            for c in (task.finger.cutdepth_mm, 0.0)
+        ]
+        params = jax.tree_util.tree_map(lambda *x: np.stack(x), *ps)
+        t0 = time.perf_counter()
+        snaps = grasp.simulate_c(sc, task, params, perts)
+        secs = time.perf_counter() - t0
+        out = grasp.classify(sc, task, snaps, params.stroke, nominal=centre)
+        aligned, status = np.asarray(out.aligned), np.asarray(out.status)
+        rec = {
+            "variant": name,
+            "sim": VARIANTS[name],
+            "grasps_per_design": int(perts.shape[0]),
+            "designs": ["v", "flat"],
+            "c_seconds": secs,
+            "aligned_rate": aligned.mean(-1).tolist(),
+            "status_counts": [np.bincount(s, minlength=len(grasp.Status)).tolist() for s in status],
+        }
+        if ref is None:
+            ref = (aligned, status)
+        else:
+            rec["aligned_same"] = (aligned == ref[0]).mean(-1).tolist()
+            rec["status_same"] = (status == ref[1]).mean(-1).tolist()
+        print(json.dumps(rec), flush=True)
+        if args.out:
+            with open(args.out, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
