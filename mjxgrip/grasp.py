@@ -352,7 +352,9 @@ def simulate_mjx(
         implementation needs (flat for MuJoCo Warp). Both give the same rollouts.
 
     Returns:
-      Snapshots with leading shape (D, P), float32. Jit at the caller.
+      Snapshots with leading shape (D, P), float32. On MuJoCo Warp, a rollout that overflowed
+      a contact or constraint buffer has NaN `qvel_hold` (a SIM_FAILURE in `classify`). Jit at
+      the caller.
     """
     from mujoco import mjx
 
@@ -375,7 +377,15 @@ def simulate_mjx(
 
         steps = jnp.arange(ctrl.shape[0], dtype=jnp.int32)
         (d, snaps), _ = jax.lax.scan(step, (d, snaps0), (steps, ctrl))
-        return Snapshots(snaps[0], snaps[1], snaps[2], d.qvel, d.time)
+        qvel = d.qvel
+        if _is_warp(m):
+            # MuJoCo Warp drops the contacts or constraint rows that do not fit its buffers
+            # (and prints so); its per-world overflow flags stay set for the rest of the
+            # rollout. Such a rollout is not valid physics: NaN velocities make it a
+            # SIM_FAILURE in `classify`.
+            lost = (d._impl.overflow & _warp_lost_physics()) != 0
+            qvel = jnp.where(lost, jnp.nan, qvel)
+        return Snapshots(snaps[0], snaps[1], snaps[2], qvel, d.time)
 
     def per_design(m, p):
         q0 = initial_qpos(scene, p)
@@ -396,6 +406,14 @@ def simulate_mjx(
     pert_axis = 0 if perts.ndim == 3 else None
     with jax.named_scope("rollout"):
         return jax.vmap(per_design, in_axes=(in_axes, pert_axis))(mx, perts)
+
+
+def _warp_lost_physics() -> int:
+    """MuJoCo Warp's overflow bits that mean contacts or constraints were dropped (not the
+    solver's iteration caps, which C MuJoCo also applies)."""
+    from mujoco.mjx.third_party.mujoco_warp import OverflowType as O  # noqa: N814
+
+    return int(O.NEFC | O.NJMAX_NNZ | O.BROADPHASE | O.NARROWPHASE | O.CCD | O.NVMAX)
 
 
 def _is_warp(mx: Any) -> bool:

@@ -148,10 +148,10 @@ def _warp_ready() -> bool:
 
 
 @pytest.mark.skipif(not _warp_ready(), reason="needs warp-lang")
-def test_warp_rollout_keeps_few_cuda_graphs(short_task):
+def test_warp_rollouts_keep_few_graphs_and_flag_buffer_overflows(short_task):
     """Each of an MJX-Warp rollout's FFI calls keeps at most WARP_GRAPH_CACHE CUDA graphs
-    (each holds its step's scratch memory; Warp's default of 32 ran a GPU out of memory), and
-    the rollout still holds the part."""
+    (each holds its step's scratch memory; Warp's default of 32 ran a GPU out of memory), the
+    rollouts hold the part, and rollouts that overflowed Warp's buffers are failures."""
     from mujoco.mjx.warp import ffi
 
     sc = scene.build_scene(short_task)
@@ -166,6 +166,16 @@ def test_warp_rollout_keeps_few_cuda_graphs(short_task):
     out = grasp.classify(sc, short_task, snaps, params.stroke)
     held = np.isin(np.asarray(out.status), [grasp.Status.SUCCESS, grasp.Status.SLIPPED])
     assert held.all()
+
+    # Too few constraint rows: MuJoCo Warp drops rows (and prints so). With 30 rows these
+    # rollouts would still "hold" the part (measured); they must come out as simulation
+    # failures instead.
+    from mujoco import mjx
+
+    small = mjx.make_data(sc.model, impl="warp", naconmax=32 * 2 * len(PERTS), njmax=30)
+    fn_small = jax.jit(lambda m, p: grasp.simulate_mjx(m, axes, sc, short_task, p, data=small))
+    out_small = grasp.classify(sc, short_task, fn_small(bm, jnp.asarray(PERTS)), params.stroke)
+    assert (np.asarray(out_small.status) == grasp.Status.SIM_FAILURE).all()
 
 
 @pytest.mark.slow
