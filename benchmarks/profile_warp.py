@@ -27,26 +27,21 @@ import numpy as np
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # leave the GPU to Warp
 
 
-def _setup(worlds: int, seed: int = 0):
-    import jax
+def _setup(worlds: int):
+    from benchmarks.bench_grasp import _setup as grasp_setup
+    from mjxgrip import grasp
 
-    from mjxgrip import config, geometry, grasp, scene
-
-    task = config.TaskSpec()
-    sc = scene.build_scene(task)
-    perts = np.array(
-        grasp.sample_perturbations(jax.random.key(seed), task.perturb, worlds), np.float32
-    )
-    perts[0] = 0.0
+    task, sc, perts, params = grasp_setup(worlds)
     qpos0 = np.asarray(grasp.initial_qpos(sc, perts), np.float32)
-    stroke = np.asarray(geometry.FingerParams.from_spec(task.finger).stroke)[None]
-    return task, sc, qpos0, stroke
+    return task, sc, qpos0, np.asarray(params.stroke)
 
 
 def _variant_model(sc, variant: dict):
+    import copy
+
     import mujoco
 
-    m = _copy_model(sc.model)
+    m = copy.deepcopy(sc.model)
     for key, val in variant.items():
         if key.startswith("opt."):
             setattr(m.opt, key[4:], val)
@@ -59,13 +54,7 @@ def _variant_model(sc, variant: dict):
     return m
 
 
-def _copy_model(model):
-    import copy
-
-    return copy.deepcopy(model)
-
-
-def _run(mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, graph=True, sizes=None):
+def _run(mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, sizes=None):
     """The whole schedule on len(qpos0) worlds.
 
     Returns:
@@ -75,9 +64,7 @@ def _run(mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, graph=Tru
 
     n = qpos0.shape[0]
     mw = mjw.put_model(m)
-    mw.opt.warn_overflow = int(
-        mw.opt.warn_overflow & ~(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
-    )
+    mw.opt.warn_overflow = int(mw.opt.warn_overflow & grasp.warp_warn_mask())
     for key, val in (warp_opts or {}).items():
         setattr(mw.opt, key, val)
     sizes = sizes or {}
@@ -94,7 +81,7 @@ def _run(mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, graph=Tru
     snaps = []
     peaks: dict = {}
     trace = None
-    use_graph = graph and wp.get_device().is_cuda
+    use_graph = wp.get_device().is_cuda
     if use_graph:
         wp.copy(d.ctrl, ctrl_dev[0])
         with wp.ScopedCapture() as cap:
@@ -186,7 +173,7 @@ def main(argv=None) -> int:
     na, nc, _, _ = grasp.phase_steps(task)
     if "trace" in parts and wp.get_device().is_cuda:
         steps = set(range(na + 20, na + nc, 13))
-        _, _, _, _, trace, _ = _run(mjw, wp, _copy_model(sc.model), task, qpos0, trace_steps=steps)
+        _, _, _, _, trace, _ = _run(mjw, wp, sc.model, task, qpos0, trace_steps=steps)
         flat = _flatten(trace)
         per_step = {k: v / len(steps) for k, v in sorted(flat.items(), key=lambda kv: -kv[1])}
         emit(

@@ -277,14 +277,18 @@ def put_model(model: mujoco.MjModel, impl: str, device: Any = None) -> Any:
 
     mx = mjx.put_model(model, impl=impl, device=device)
     if impl == "warp":
-        from mujoco.mjx.third_party.mujoco_warp import OverflowType
-
         ow = mx.opt._impl
-        mask = ~(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
-        mx = mx.replace(
-            opt=mx.opt.replace(_impl=ow.replace(warn_overflow=int(ow.warn_overflow & mask)))
-        )
+        warn = int(ow.warn_overflow & warp_warn_mask())
+        mx = mx.replace(opt=mx.opt.replace(_impl=ow.replace(warn_overflow=warn)))
     return mx
+
+
+def warp_warn_mask() -> int:
+    """MuJoCo Warp's `opt.warn_overflow` bits kept by `put_model`: all but the solver's
+    iteration caps."""
+    from mujoco.mjx.third_party.mujoco_warp import OverflowType as O  # noqa: N814
+
+    return int(~(O.ITERATIONS | O.LS_ITERATIONS))
 
 
 WARP_GRAPH_CACHE = 4
