@@ -102,7 +102,7 @@ def bench_workflow(size: str) -> list[dict]:
     first = per_gen[0] if per_gen else float("nan")
     # before the first generation: preparation, the initial evaluation and its compile
     before = timing["optimization"] - sum(per_gen)
-    after = timing["final_evaluation"] + timing["figures_and_report"]
+    after = timing["reselection"] + timing["final_evaluation"] + timing["figures_and_report"]
     projected = timing["task_preparation"] + before + first + (full_gens - 1) * per_gen_s + after
     return [
         record(
@@ -117,6 +117,7 @@ def bench_workflow(size: str) -> list[dict]:
             initial_evaluation_s=before,
             first_generation_s=first,
             generation_s=per_gen_s,
+            reselection_s=timing["reselection"],
             final_evaluation_s=timing["final_evaluation"],
             figures_and_report_s=timing["figures_and_report"],
             wall_s=wall,
@@ -124,6 +125,8 @@ def bench_workflow(size: str) -> list[dict]:
             projected_wall_s=projected if gens != full_gens else wall,
             initial_compensation=rep["initial"]["metrics"]["compensation_rate"],
             final_compensation=rep["final"]["metrics"]["compensation_rate"],
+            final_compensation_pooled=rep["final"]["compensation_rate_pooled"],
+            final_compensation_grasps=rep["final"]["compensation_grasps_pooled"],
             final_theta_step_deg=rep["final"]["design"]["theta_step_deg"],
             decision=rep["decision"],
         )

@@ -123,6 +123,91 @@ def num_grasps(task: TaskSpec) -> int:
     )
 
 
+# fold_in tag of the re-selection draws' key: far above any generation index, so the draws
+# are independent of every generation's
+RESELECT_TAG = 0x5E1EC7
+
+
+def reselect(
+    task: TaskSpec,
+    evaluate_unit: Callable[[jax.Array, jax.Array], Any],
+    history: list[optimize.GenerationRecord],
+    x0: np.ndarray,
+) -> dict[str, Any] | None:
+    """Pick the final design on fresh vision-error draws.
+
+    The optimizer's best-so-far is the best of every generation's noisy estimate, each on its
+    own draw of `num_compensation_grasps` grasps, so it is biased: near the target it is
+    typically a design that was lucky on its draw (on the default task, 99.0 % on its
+    generation's draw and 98.9 % on generation 0's). Here the run's `population` best distinct
+    candidates by fitness (the initial design among them) are evaluated again, one batch on
+    each of `task.optimize.reselect_draws` draws that no generation used, and the design with the
+    lowest joint objective on the pooled compensation rate is the final one.
+
+    Args:
+      task: the task.
+      evaluate_unit: the optimizer's compiled evaluation, `(key, unit (B, n)) -> (fitness, aux)`.
+      history: the run's generation records.
+      x0: (n,) the initial design in unit space.
+
+    Returns:
+      None without history or with `reselect_draws = 0`; else a dict with `unit` (n,), the
+      chosen candidate's pooled `compensation_rate`, its per-draw rates, `objective`, `fitness`
+      (its optimization fitness), `generation` (-1: the initial design), the number of
+      `candidates`, `draws` and `grasps` (per candidate, all draws).
+    """
+    draws = task.optimize.reselect_draws
+    if not history or draws == 0:
+        return None
+    pop = population(task)
+    units = np.concatenate([np.asarray(r.unit_params, np.float32) for r in history])
+    fit = np.concatenate([np.asarray(r.fitness, np.float64) for r in history])
+    gens = np.concatenate([np.full(len(r.fitness), int(r.generation)) for r in history])
+    order = np.argsort(np.where(np.isfinite(fit), fit, np.inf), kind="stable")
+    picked, seen = [], {np.asarray(x0, np.float32).tobytes()}
+    for i in order:
+        if len(picked) == pop - 1:
+            break
+        if units[i].tobytes() not in seen:
+            seen.add(units[i].tobytes())
+            picked.append(int(i))
+    cands = np.concatenate([np.asarray(x0, np.float32)[None], units[picked]])
+    num = len(cands)
+    # pad to the population: the batch shape of the generations' evaluation
+    batch = np.concatenate([cands, np.repeat(cands[:1], pop - num, axis=0)])
+    keys = jax.random.split(
+        jax.random.fold_in(jax.random.key(task.optimize.seed), RESELECT_TAG), draws
+    )
+    rates, aux = [], None
+    for k in keys:
+        aux = parallel.to_host(evaluate_unit(k, jnp.asarray(batch))[1])
+        rates.append(np.asarray(aux["compensation_rate"], np.float64)[:num])
+    comp = np.mean(rates, axis=0)
+    objective = np.asarray(
+        optimize.joint_objective(
+            np.asarray(aux["runtime_s"])[:num],
+            comp,
+            np.asarray(aux["stress_index"])[:num],
+            np.asarray(aux["sane"])[:num],
+            target_rate=task.align.target_rate,
+            spec=task.optimize,
+        ),
+        np.float64,
+    )
+    best = int(np.argmin(objective))
+    return {
+        "unit": cands[best],
+        "compensation_rate": float(comp[best]),
+        "compensation_rate_per_draw": [float(r[best]) for r in rates],
+        "objective": float(objective[best]),
+        "fitness": float(fit[picked[best - 1]]) if best else None,
+        "generation": int(gens[picked[best - 1]]) if best else -1,
+        "candidates": num,
+        "draws": draws,
+        "grasps": draws * task.align.num_compensation_grasps,
+    }
+
+
 def _metrics_dict(m: api.Metrics, i: int = 0) -> dict[str, Any]:
     d = {k: np.asarray(v)[i].tolist() for k, v in m._asdict().items()}
     box = d.pop("capability_box")
@@ -352,19 +437,29 @@ def run(
         mesh=mesh,
     )
     t_opt = time.perf_counter()
-    best = unit_to_design(jnp.asarray(res.best_unit)[None], task)
-    # Re-evaluate on generation 0's draw with the optimizer's own compiled single evaluation
-    # (no further compile); the initial design goes through the same unit-space round trip.
-    eval_key = optimize.generation_keys(jax.random.key(task.optimize.seed), 0)[1]
+    # The optimizer's own compiled evaluation (no further compile for the population's batch).
     if mesh is None:
         _, evaluate_unit = optimize.compiled(objective, task.optimize)
     else:
         _, evaluate_unit = parallel.sharded_compiled(objective, task.optimize, mesh)
+    if res.history:
+        print(
+            f"re-selecting the final design: the best {population(task)} candidates on "
+            f"{task.optimize.reselect_draws} fresh vision-error draws...",
+            flush=True,
+        )
+    chosen = reselect(task, evaluate_unit, res.history, x0)
+    best_unit = res.best_unit if chosen is None else chosen["unit"]
+    t_reselect = time.perf_counter()
+    best = unit_to_design(jnp.asarray(best_unit)[None], task)
+    # Re-evaluate the initial and the final design on generation 0's draw (the initial design
+    # goes through the same unit-space round trip).
+    eval_key = optimize.generation_keys(jax.random.key(task.optimize.seed), 0)[1]
 
     def metrics(unit) -> api.Metrics:
         return api.Metrics(**parallel.to_host(evaluate_unit(eval_key, jnp.asarray(unit)[None])[1]))
 
-    final_m, init_m = metrics(res.best_unit), metrics(x0)
+    final_m, init_m = metrics(best_unit), metrics(x0)
     t_eval = time.perf_counter()
     target = task.align.target_rate
     init_d, final_d = _metrics_dict(init_m), _metrics_dict(final_m)
@@ -372,7 +467,18 @@ def run(
     init_d["theta_step_deg"] = init_design["theta_step_deg"]
     final_d["theta_step_deg"] = final_design["theta_step_deg"]
     can_init = init_d["compensation_rate"] >= target
-    can_final = final_d["compensation_rate"] >= target
+    # The final answer pools generation 0's draw with the re-selection draws.
+    n_comp = task.align.num_compensation_grasps
+    if chosen is None:
+        final_rate, final_grasps = final_d["compensation_rate"], n_comp
+    else:
+        final_grasps = chosen["grasps"] + n_comp
+        final_rate = (
+            chosen["compensation_rate"] * chosen["grasps"] + final_d["compensation_rate"] * n_comp
+        ) / final_grasps
+        chosen = {k: v for k, v in chosen.items() if k != "unit"}
+        chosen["pooled_compensation_rate"] = final_rate
+    can_final = final_rate >= target
 
     fig1 = fig3 = None
     if primary:  # process 0 writes the files
@@ -407,7 +513,7 @@ def run(
             f"optimized ({len(res.history)} generations x {population(task)} designs x "
             f"{num_grasps(task)} grasps): step {final_design['theta_step_deg']:.2f} deg "
             f"({final_d['num_templates']:.0f} templates, {final_d['runtime_ms']:.2f} ms), "
-            f"compensation {final_d['compensation_rate']:.1%} -> can compensate: "
+            f"compensation {final_rate:.1%} on {final_grasps} grasps -> can compensate: "
             f"{'YES' if can_final else 'NO'}; stress index {final_d['stress_index']:.2f}, "
             f"sane {bool(final_d['sane'])}"
         )
@@ -421,12 +527,17 @@ def run(
         )
     else:
         lines.append("the initial design already compensates: no optimization needed")
-    n_comp = task.align.num_compensation_grasps
-    lines.append(
-        f"compensation rates are measured on {n_comp} grasps drawn from the vision errors "
-        f"(one grasp = {1 / n_comp:.2%}); the initial and final designs are re-evaluated on "
-        "generation 0's draw, so a design selected on a near-target draw can land just below it"
+    note = (
+        f"compensation rates are measured on grasps drawn from the vision errors, {n_comp} per "
+        f"draw (one grasp = {1 / n_comp:.2%}); the initial design's on generation 0's draw"
     )
+    if chosen is not None:
+        note += (
+            f"; the final design was picked from the run's best {chosen['candidates']} "
+            f"candidates on {chosen['draws']} fresh draws, and its rate pools those draws with "
+            f"generation 0's ({final_d['compensation_rate']:.1%} on generation 0's alone)"
+        )
+    lines.append(note)
     if budget_msg:
         lines.append(budget_msg)
     wall = time.perf_counter() - t_start
@@ -440,7 +551,14 @@ def run(
             "optimized": bool(res.history),
         },
         "initial": {"design": init_design, "metrics": init_d},
-        "final": {"design": final_design, "metrics": final_d},
+        # metrics: on generation 0's draw, like the initial design's
+        "final": {
+            "design": final_design,
+            "metrics": final_d,
+            "compensation_rate_pooled": final_rate,
+            "compensation_grasps_pooled": final_grasps,
+            "reselection": chosen,
+        },
         "fig1": fig1,
         "fig3_quantization": fig3,
         "optimization": {
@@ -457,7 +575,8 @@ def run(
             "task_preparation": prep_s,
             # initial evaluation, every generation and the compiles (run_workflow)
             "optimization": t_opt - t0 - prep_s,
-            "final_evaluation": t_eval - t_opt,
+            "reselection": t_reselect - t_opt,
+            "final_evaluation": t_eval - t_reselect,
             "figures_and_report": time.perf_counter() - t_eval,
         },
         "config": task_to_dict(task),

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjxgrip import api, config, workflow
+from mjxgrip import api, config, optimize, workflow
 
 DEG = math.pi / 180
 
@@ -179,6 +179,65 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     # resume of a finished run re-evaluates nothing and reports the same result
     rep2 = workflow.run(t, tmp_path, progress=False, resume=True)
     assert rep2["final"]["design"] == rep["final"]["design"]
+
+
+def test_reselection_drops_the_lucky_best_so_far(task):
+    """The optimizer's best-so-far was lucky on its draw (true rate below the target); fresh
+    draws pick the cheapest candidate whose true rate meets it, never the initial design."""
+    t = dataclasses.replace(
+        task, optimize=dataclasses.replace(task.optimize, population=4, reselect_draws=40)
+    )
+    target = t.align.target_rate
+    # unit[0] labels the candidate: true rate and runtime per label; x0 (label 0) is far off
+    true = {0.0: target - 0.2, 0.1: target - 0.01, 0.2: target + 0.005, 0.3: target + 0.005}
+    runtime = {0.0: 0.01, 0.1: 0.02, 0.2: 0.05, 0.3: 0.08}
+    seen_keys = []
+
+    def evaluate_unit(key, unit):
+        seen_keys.append(np.asarray(jax.random.key_data(key)).tobytes())
+        labels = [round(float(u), 1) for u in np.asarray(unit)[:, 0]]
+        noise = np.asarray(jax.random.normal(key, (len(labels),))) * 0.01
+        rate = np.clip([true[lb] for lb in labels] + noise, 0.0, 1.0)
+        aux = {
+            "compensation_rate": jnp.asarray(rate, jnp.float32),
+            "runtime_s": jnp.asarray([runtime[lb] for lb in labels], jnp.float32),
+            "stress_index": jnp.ones(len(labels), jnp.float32),
+            "sane": jnp.ones(len(labels), jnp.float32),
+        }
+        return jnp.zeros(len(labels)), aux
+
+    def record(gen, labels, fitness):
+        unit = np.zeros((len(labels), 2), np.float32)
+        unit[:, 0] = labels
+        return optimize.GenerationRecord(
+            generation=np.int32(gen),
+            unit_params=unit,
+            fitness=np.asarray(fitness, np.float32),
+            aux={},
+            best_fitness=np.float32(min(fitness)),
+            best_unit=unit[int(np.argmin(fitness))],
+            mean_unit=unit[0],
+            sigma=np.float32(0.1),
+        )
+
+    # label 0.1 has the best fitness (a lucky draw); 0.3 appears twice (counted once)
+    history = [record(0, [0.3, 0.2, 0.3, 0.1], [0.8, 0.5, 0.8, 0.2])]
+    x0 = np.zeros(2, np.float32)
+    out = workflow.reselect(t, evaluate_unit, history, x0)
+    assert out["candidates"] == 4  # x0 and the three distinct candidates
+    assert out["generation"] == 0 and out["fitness"] == pytest.approx(0.5)
+    assert out["compensation_rate"] == pytest.approx(true[0.2], abs=0.005)
+    assert out["compensation_rate"] >= target
+    np.testing.assert_allclose(out["unit"], [0.2, 0.0])
+    assert out["draws"] == 40 and out["grasps"] == 40 * t.align.num_compensation_grasps
+    # the draws are fresh: no generation's evaluation key among them
+    gen_keys = {
+        np.asarray(jax.random.key_data(optimize.generation_keys(jax.random.key(0), g)[1])).tobytes()
+        for g in range(100)
+    }
+    assert len(set(seen_keys)) == 40 and not gen_keys & set(seen_keys)
+    off = dataclasses.replace(t, optimize=dataclasses.replace(t.optimize, reselect_draws=0))
+    assert workflow.reselect(off, evaluate_unit, history, x0) is None
 
 
 def test_engine_impl_resolution_on_cpu():
