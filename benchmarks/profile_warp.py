@@ -138,6 +138,7 @@ def _flatten(trace: dict, prefix: str = "", out: dict | None = None) -> dict:
 VARIANTS = {
     "baseline (15/12)": ({}, {}),
     "iterations 8": ({"opt.iterations": 8}, {}),
+    "iterations 10": ({"opt.iterations": 10}, {}),
     "ls_iterations 6": ({"opt.ls_iterations": 6}, {}),
     "iterations 8, ls 6": ({"opt.iterations": 8, "opt.ls_iterations": 6}, {}),
     "ccd_iterations 12": ({"opt.ccd_iterations": 12}, {}),
