@@ -138,8 +138,8 @@ def reselect(
 
     The optimizer's best-so-far is the best of every generation's noisy estimate, each on its
     own draw of `num_compensation_grasps` grasps, so it is biased: near the target it is
-    typically a design that was lucky on its draw (on the default task, 99.0 % on its
-    generation's draw and 98.9 % on generation 0's). Here the run's `population` best distinct
+    typically a design that was lucky on its draw (on the default task on an H100: 99.05 % on
+    its generation's draw, 98.87 % on generation 0's). Here the run's `population` best distinct
     candidates by fitness (the initial design among them) are evaluated again, one batch on
     each of `task.optimize.reselect_draws` draws that no generation used, and the design with the
     lowest joint objective on the pooled compensation rate is the final one.
@@ -153,8 +153,8 @@ def reselect(
     Returns:
       None without history or with `reselect_draws = 0`; else a dict with `unit` (n,), the
       chosen candidate's pooled `compensation_rate`, its per-draw rates, `objective`, `fitness`
-      (its optimization fitness), `generation` (-1: the initial design), the number of
-      `candidates`, `draws` and `grasps` (per candidate, all draws).
+      (on its generation's draw; None for the initial design), `generation` (-1: the initial
+      design), the number of `candidates`, `draws` and `grasps` (per candidate, all draws).
     """
     draws = task.optimize.reselect_draws
     if not history or draws == 0:
@@ -437,7 +437,8 @@ def run(
         mesh=mesh,
     )
     t_opt = time.perf_counter()
-    # The optimizer's own compiled evaluation (no further compile for the population's batch).
+    # The optimizer's own jitted evaluation: compiled for one design by the initial evaluation,
+    # and once more here for the population's batch.
     if mesh is None:
         _, evaluate_unit = optimize.compiled(objective, task.optimize)
     else:
