@@ -172,6 +172,17 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     ):
         assert (tmp_path / f).stat().st_size > 0, f
     assert "can compensate: NO" in (tmp_path / "summary.txt").read_text()
+    # the final design was re-selected on fresh draws, and its answer pools them with gen 0's
+    sel, n_comp = rep["final"]["reselection"], t.align.num_compensation_grasps
+    assert 2 <= sel["candidates"] <= 6 and sel["draws"] == t.optimize.reselect_draws
+    assert rep["final"]["compensation_grasps_pooled"] == (sel["draws"] + 1) * n_comp
+    pooled = (
+        sel["compensation_rate"] * sel["draws"] + rep["final"]["metrics"]["compensation_rate"]
+    ) / (sel["draws"] + 1)
+    assert rep["final"]["compensation_rate_pooled"] == pytest.approx(pooled, abs=1e-9)
+    assert rep["decision"]["can_compensate_final"] == (
+        rep["final"]["compensation_rate_pooled"] >= t.align.target_rate
+    )
     # Fig. 1 plots the final evaluation's own vision draws (same engine here: the same rate)
     assert rep["fig1"]["compensation_rate_plotted"] == pytest.approx(
         rep["final"]["metrics"]["compensation_rate"], abs=1e-6
