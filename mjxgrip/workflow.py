@@ -4,7 +4,9 @@
 2. Answer "can compensate?": does the finger align the grasps perturbed by that vision setting's
    errors at the task's target rate?
 3. If not, optimize finger and vision parameters jointly with CMA-ES (`mjxgrip.optimize`): the
-   lowest vision runtime whose error the fingers compensate, subject to manufacturability.
+   lowest vision runtime whose error the fingers compensate, subject to manufacturability. The
+   final design is picked from the run's best candidates on fresh vision-error draws
+   (`reselect`), and "can compensate?" is answered for it on those draws and generation 0's.
 4. Write a report folder: report.json (everything, including the resolved config),
    optimization.json + checkpoint.npz (resumable), finger_optimized.stl, fig1_overlay.png (vision
    error cloud on the alignment map), fig3_quantization.png, convergence.png, pareto.png and
