@@ -86,6 +86,15 @@ def record(name: str, **fields: Any) -> dict[str, Any]:
     return json.loads(json.dumps(rec, default=_jsonable))
 
 
+def emit(rec: dict[str, Any], out: str = "") -> None:
+    """Print one record as a JSON line and, given a path, append it there too."""
+    line = json.dumps(rec)
+    print(line, flush=True)
+    if out:
+        with open(out, "a") as f:
+            f.write(line + "\n")
+
+
 def _jsonable(x: Any) -> Any:
     try:
         import numpy as np

@@ -17,7 +17,6 @@ Usage: python -m benchmarks.profile_warp [--worlds N] [--parts trace,variants] [
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -159,15 +158,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     parts = args.parts.split(",")
 
-    def emit(rec):
-        print(json.dumps(rec), flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(rec) + "\n")
-
     import warp as wp
     from mujoco.mjx.third_party import mujoco_warp as mjw
 
+    from benchmarks.common import emit
     from mjxgrip import grasp
 
     task, sc, qpos0, stroke = _setup(args.worlds)
@@ -183,7 +177,8 @@ def main(argv=None) -> int:
                 "worlds": args.worlds,
                 "steps_traced": len(steps),
                 "ms_per_step": per_step,
-            }
+            },
+            args.out,
         )
 
     if "variants" in parts:
@@ -214,7 +209,7 @@ def main(argv=None) -> int:
             else:
                 rec["aligned_agree"] = float((aligned == base[0]).mean())
                 rec["status_agree"] = float((status == base[1]).mean())
-            emit(rec)
+            emit(rec, args.out)
     return 0
 
 

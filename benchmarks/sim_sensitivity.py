@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 
 import jax
 import numpy as np
 
+from benchmarks.common import emit
 from mjxgrip import config, geometry, grasp, scene
 
 VARIANTS = {
@@ -72,10 +72,7 @@ def main(argv=None) -> int:
         else:
             rec["aligned_same"] = (aligned == ref[0]).mean(-1).tolist()
             rec["status_same"] = (status == ref[1]).mean(-1).tolist()
-        print(json.dumps(rec), flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(rec) + "\n")
+        emit(rec, args.out)
     return 0
 
 
