@@ -445,7 +445,7 @@ def run(
         _, evaluate_unit = optimize.compiled(objective, task.optimize)
     else:
         _, evaluate_unit = parallel.sharded_compiled(objective, task.optimize, mesh)
-    if res.history:
+    if res.history and task.optimize.reselect_draws:
         print(
             f"re-selecting the final design: the best {population(task)} candidates on "
             f"{task.optimize.reselect_draws} fresh vision-error draws...",
@@ -480,7 +480,6 @@ def run(
             chosen["compensation_rate"] * chosen["grasps"] + final_d["compensation_rate"] * n_comp
         ) / final_grasps
         chosen = {k: v for k, v in chosen.items() if k != "unit"}
-        chosen["pooled_compensation_rate"] = final_rate
     can_final = final_rate >= target
 
     fig1 = fig3 = None
