@@ -7,11 +7,18 @@ keeps them. Two parts:
 - `trace`: MuJoCo Warp's event trace (GPU time per function) over the close phase. Tracing
   runs the step without its CUDA graph and its solver loop from the host, so the absolute
   times are several times the graph's; the shares are what it is for.
+- `kernels`: GPU time per kernel (Warp's CUDA activity timing) over steps of the close, lift
+  and hold phases, launched without the CUDA graph (the solver loop then stops on the host once
+  every world has converged, as the graph's conditional does). Kernel times are GPU times, so
+  they add up to the graph's step time less its launch gaps.
 - `variants`: the whole schedule per setting, steps/s and the outcome of every rollout against
   the baseline (aligned and success flags that agree, per world), with the peak contacts per
-  world and constraint rows seen at the phase ends.
+  world and constraint rows seen at the phase ends. A setting is a compiled-model option
+  (`opt.NAME`), a MuJoCo Warp option, a MuJoCo Warp launch block size (`block_dim.NAME`) or a
+  buffer size.
 
-Usage: python -m benchmarks.profile_warp [--worlds N] [--parts trace,variants] [--variants A;B]
+Usage: python -m benchmarks.profile_warp [--worlds N] [--parts trace,kernels,variants]
+       [--variants A;B]
 """
 
 from __future__ import annotations
@@ -53,11 +60,14 @@ def _variant_model(sc, variant: dict):
     return m
 
 
-def _run(mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, sizes=None):
+def _run(
+    mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, kernel_steps=None, sizes=None
+):
     """The whole schedule on len(qpos0) worlds.
 
     Returns:
-      (seconds, phase-end qpos list, final qvel, final time, event trace or None, peaks).
+      (seconds, phase-end qpos list, final qvel, final time, event trace or per-kernel GPU ms
+      (name -> [total ms, launches]) or None, peaks).
     """
     from mjxgrip import grasp
 
@@ -65,7 +75,10 @@ def _run(mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, sizes=Non
     mw = mjw.put_model(m)
     mw.opt.warn_overflow = int(mw.opt.warn_overflow & grasp.warp_warn_mask())
     for key, val in (warp_opts or {}).items():
-        setattr(mw.opt, key, val)
+        if key.startswith("block_dim."):
+            setattr(mw.block_dim, key[len("block_dim.") :], val)
+        else:
+            setattr(mw.opt, key, val)
     sizes = sizes or {}
     per_world = sizes.get("contacts_per_world", grasp.WARP_CONTACTS_PER_WORLD)
     njmax = sizes.get("njmax", grasp.WARP_NJMAX)
@@ -101,6 +114,14 @@ def _run(mjw, wp, m, task, qpos0, *, warp_opts=None, trace_steps=None, sizes=Non
                 wp.synchronize()
                 tr = tracer.trace()
             trace = tr if trace is None else warp_util._merge(trace, tr)
+        elif kernel_steps is not None and t in kernel_steps:
+            wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_KERNEL_BUILTIN)
+            mjw.step(mw, d)
+            trace = trace if trace is not None else {}
+            for r in wp.timing_end():
+                tot = trace.setdefault(r.name, [0.0, 0])
+                tot[0] += r.elapsed
+                tot[1] += 1
         elif use_graph:
             wp.capture_launch(cap.graph)
         else:
@@ -146,6 +167,13 @@ VARIANTS = {
     "ls 6, tolerance 1e-6": ({"opt.ls_iterations": 6, "opt.tolerance": 1e-6}, {}),
     "no graph_conditional": ({}, {"graph_conditional": False}),
     "njmax 128, 32 contacts/world": ({}, {}, {"njmax": 128, "contacts_per_world": 32}),
+    "njmax 64": ({}, {}, {"njmax": 64}),
+    "linesearch block 64": ({}, {"block_dim.linesearch_iterative": 64}),
+    "linesearch block 16": ({}, {"block_dim.linesearch_iterative": 16}),
+    "JTDAJ block 32": ({}, {"block_dim.update_gradient_JTDAJ_dense": 32}),
+    "JTDAJ block 64": ({}, {"block_dim.update_gradient_JTDAJ_dense": 64}),
+    "cholesky block 32": ({}, {"block_dim.update_gradient_cholesky": 32}),
+    "pyramidal cone": ({"opt.cone": 0}, {}),
 }
 
 
@@ -177,6 +205,31 @@ def main(argv=None) -> int:
                 "worlds": args.worlds,
                 "steps_traced": len(steps),
                 "ms_per_step": per_step,
+            },
+            args.out,
+        )
+
+    if "kernels" in parts and wp.get_device().is_cuda:
+        nl = grasp.phase_steps(task)[2]
+        steps = set(range(na + 20, na + nc + nl + 100, 17))
+        _, _, _, _, kern, _ = _run(mjw, wp, sc.model, task, qpos0, kernel_steps=steps)
+        total = sum(v[0] for v in kern.values())
+        top = sorted(kern.items(), key=lambda kv: -kv[1][0])
+        emit(
+            {
+                "part": "kernels",
+                "worlds": args.worlds,
+                "steps_timed": len(steps),
+                "gpu_ms_per_step": total / len(steps),
+                "kernels": [
+                    {
+                        "name": k,
+                        "ms_per_step": v[0] / len(steps),
+                        "launches_per_step": v[1] / len(steps),
+                        "share": v[0] / total,
+                    }
+                    for k, v in top[:40]
+                ],
             },
             args.out,
         )
