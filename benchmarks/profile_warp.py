@@ -49,7 +49,9 @@ def _variant_model(sc, variant: dict):
 
     m = copy.deepcopy(sc.model)
     for key, val in variant.items():
-        if key.startswith("opt."):
+        if key == "opt.disableflags":
+            m.opt.disableflags |= val
+        elif key.startswith("opt."):
             setattr(m.opt, key[4:], val)
         elif key == "no_chamfer" and val:
             for side in sc.finger_geom_ids:
@@ -174,6 +176,12 @@ VARIANTS = {
     "JTDAJ block 64": ({}, {"block_dim.update_gradient_JTDAJ_dense": 64}),
     "cholesky block 32": ({}, {"block_dim.update_gradient_cholesky": 32}),
     "pyramidal cone": ({"opt.cone": 0}, {}),
+    "ccd block 32": ({}, {"block_dim.convex_ccd": 32}),
+    "ccd block 128": ({}, {"block_dim.convex_ccd": 128}),
+    "ccd block 256": ({}, {"block_dim.convex_ccd": 256}),
+    "ccd_tolerance 1e-5": ({"opt.ccd_tolerance": 1e-5}, {}),
+    "ccd_iterations 8": ({"opt.ccd_iterations": 8}, {}),
+    "no multiccd": ({"opt.disableflags": 1 << 19}, {}),  # mjDSBL_MULTICCD
 }
 
 
