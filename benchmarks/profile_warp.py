@@ -202,6 +202,9 @@ def main(argv=None) -> int:
 
     task, sc, qpos0, stroke = _setup(args.worlds)
     na, nc, _, _ = grasp.phase_steps(task)
+    skipped = [p for p in ("trace", "kernels") if p in parts and not wp.get_device().is_cuda]
+    if skipped:
+        print(f"skipping {', '.join(skipped)}: GPU timing needs a CUDA device", file=sys.stderr)
     if "trace" in parts and wp.get_device().is_cuda:
         steps = set(range(na + 20, na + nc, 13))
         _, _, _, _, trace, _ = _run(mjw, wp, sc.model, task, qpos0, trace_steps=steps)
