@@ -95,6 +95,16 @@ def emit(rec: dict[str, Any], out: str = "") -> None:
             f.write(line + "\n")
 
 
+def apply_model_options(model: Any, variant: dict[str, Any]) -> None:
+    """Set a variant's compiled-model options (`opt.NAME` keys) on an MjModel, in place;
+    `opt.disableflags` bits are added to the model's. Other keys are left to the caller."""
+    for key, val in variant.items():
+        if key == "opt.disableflags":
+            model.opt.disableflags |= val
+        elif key.startswith("opt."):
+            setattr(model.opt, key[4:], val)
+
+
 def _jsonable(x: Any) -> Any:
     try:
         import numpy as np

@@ -47,13 +47,12 @@ def _variant_model(sc, variant: dict):
 
     import mujoco
 
+    from benchmarks.common import apply_model_options
+
     m = copy.deepcopy(sc.model)
+    apply_model_options(m, variant)
     for key, val in variant.items():
-        if key == "opt.disableflags":
-            m.opt.disableflags |= val
-        elif key.startswith("opt."):
-            setattr(m.opt, key[4:], val)
-        elif key == "no_chamfer" and val:
+        if key == "no_chamfer" and val:
             for side in sc.finger_geom_ids:
                 for g in side:
                     if "chamfer" in mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g):
@@ -201,7 +200,7 @@ def main(argv=None) -> int:
     from mjxgrip import grasp
 
     task, sc, qpos0, stroke = _setup(args.worlds)
-    na, nc, _, _ = grasp.phase_steps(task)
+    na, nc, nl, _ = grasp.phase_steps(task)
     skipped = [p for p in ("trace", "kernels") if p in parts and not wp.get_device().is_cuda]
     if skipped:
         print(f"skipping {', '.join(skipped)}: GPU timing needs a CUDA device", file=sys.stderr)
@@ -221,7 +220,6 @@ def main(argv=None) -> int:
         )
 
     if "kernels" in parts and wp.get_device().is_cuda:
-        nl = grasp.phase_steps(task)[2]
         steps = set(range(na + 20, na + nc + nl + 100, 17))
         _, _, _, _, kern, _ = _run(mjw, wp, sc.model, task, qpos0, kernel_steps=steps)
         total = sum(v[0] for v in kern.values())

@@ -21,7 +21,7 @@ import time
 import jax
 import numpy as np
 
-from benchmarks.common import emit
+from benchmarks.common import apply_model_options, emit
 from mjxgrip import config, geometry, grasp, scene
 
 VARIANTS = {
@@ -60,9 +60,7 @@ def main(argv=None) -> int:
         sim = dataclasses.replace(base.sim, **fields)
         task = dataclasses.replace(base, sim=sim)
         sc = scene.build_scene(task)
-        for key, val in VARIANTS[name].items():
-            if key.startswith("opt."):
-                setattr(sc.model.opt, key[4:], val)
+        apply_model_options(sc.model, VARIANTS[name])
         jitter = VARIANTS[name].get("jitter", 0.0)
         rng = np.random.default_rng(0)
         run_perts = perts + jitter * rng.standard_normal(perts.shape).astype(np.float32)
