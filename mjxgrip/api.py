@@ -164,12 +164,9 @@ def _runtime_model(task: TaskSpec):
             per_template_s=jnp.float32(al.runtime_per_template_s),
             label="config",
         )
-    from scipy.optimize import nnls
-
     from mjxgrip.vision.report import measure_runtime
 
-    # Four template counts, a line fitted with non-negative slope and intercept: on a loaded
-    # machine an unconstrained fit of a few noisy timings can come out with a negative slope.
+    # Four template counts; `measure_runtime` fits the line (non-negative intercept and slope).
     be = spec.runtime_backend
     images, _ = vision.render_scene_set(jax.random.key(spec.seed + 1), task, spec.runtime_images)
     rt = measure_runtime(
@@ -180,14 +177,9 @@ def _runtime_model(task: TaskSpec):
         repeats=3,
         num_threads=1,  # OpenCV: one image after another on one core (unused by JAX)
     )
-    n = np.asarray(rt["num_templates"], np.float64)
-    t = np.asarray(rt[f"{be}_s"], np.float64)
-    (icpt, slope), _ = nnls(np.stack([np.ones_like(n), n], -1), t)
-    label = rt[f"{be}_model"]["label"]  # measure_runtime fits one per backend
+    fit = vision.runtime_model_from_dict(rt[f"{be}_model"])
     where = "1 CPU core" if be == "opencv" else rt["device"]
-    return vision.RuntimeModel(
-        jnp.float32(icpt), jnp.float32(slope), label=f"{label} (measured, {where})"
-    )
+    return dataclasses.replace(fit, label=f"{fit.label} (measured, {where})")
 
 
 def _vision_key(task: TaskSpec) -> TaskSpec:

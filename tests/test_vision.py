@@ -440,6 +440,13 @@ def test_template_counts_and_runtime_model():
     assert abs(float(model.intercept_s) - 0.001) < 1e-7
     concave = fit_runtime_model([10, 20, 40], [0.001, 0.004, 0.009])  # line would cross 0 at N>0
     assert float(concave.intercept_s) == 0.0 and float(predict_runtime_s(concave, 1)) > 0
+    # Noisy timings that fall with N: the best line with a non-negative slope is flat at their
+    # mean (clamping the free fit's negative slope alone would keep its too-high intercept).
+    falling = fit_runtime_model([10, 20, 40], [0.005, 0.004, 0.0035])
+    assert float(falling.per_template_s) == 0.0
+    assert abs(float(falling.intercept_s) - 0.0125 / 3) < 1e-8
+    with pytest.raises(ValueError, match="finite"):
+        fit_runtime_model([10, 20], [0.001, float("nan")])
     pred = jax.jit(predict_runtime_s)(model, num_templates_for_step(jnp.radians(1.0), 2 * math.pi))
     assert abs(float(pred) - (0.001 + 2e-5 * 360)) < 1e-7
 

@@ -318,21 +318,24 @@ class RuntimeModel:
 
 def fit_runtime_model(num_templates, runtime_s, *, label: str = "") -> RuntimeModel:
     """Least-squares line through measured (N, seconds per image) points (host-side), with a
-    non-negative intercept and slope (so predictions are never negative)."""
+    non-negative intercept and slope (non-negative least squares), so predictions are never
+    negative: on a loaded machine an unconstrained fit of a few noisy timings can come out with
+    a negative slope or intercept."""
+    from scipy.optimize import nnls
+
     n = np.asarray(num_templates, np.float64)
     t = np.asarray(runtime_s, np.float64)
-    if n.shape != t.shape or n.size < 1:
+    if n.shape != t.shape or n.ndim != 1 or n.size < 1:
         raise ValueError(f"need matching, non-empty N and runtime arrays, got {n.shape}, {t.shape}")
-    if n.size == 1 or np.ptp(n) == 0:
-        slope, icpt = float(np.mean(t / np.maximum(n, 1))), 0.0
+    if not (np.all(np.isfinite(n)) and np.all(np.isfinite(t))):
+        raise ValueError("need finite N and runtime values")
+    if n.size == 1 or np.ptp(n) == 0:  # one template count: a line through the origin
+        icpt, slope = 0.0, float(np.mean(t / np.maximum(n, 1)))
     else:
-        slope, icpt = np.polyfit(n, t, 1)
-        if icpt < 0:  # a runtime is never negative: refit through the origin
-            slope, icpt = float(np.dot(n, t) / np.dot(n, n)), 0.0
-    slope = max(float(slope), 0.0)
+        (icpt, slope), _ = nnls(np.stack([np.ones_like(n), n], -1), t)
     return RuntimeModel(
-        intercept_s=jnp.asarray(icpt, jnp.float32),
-        per_template_s=jnp.asarray(slope, jnp.float32),
+        intercept_s=jnp.asarray(max(float(icpt), 0.0), jnp.float32),
+        per_template_s=jnp.asarray(max(float(slope), 0.0), jnp.float32),
         label=label,
     )
 
