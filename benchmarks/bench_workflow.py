@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 import tempfile
 import time
@@ -61,6 +62,9 @@ def bench_context(size: str) -> list[dict]:
 
 
 def bench_workflow(size: str) -> list[dict]:
+    # the task preparation's parts (vision table, runtime model) are logged at INFO
+    logging.basicConfig(format="%(name)s: %(message)s")
+    logging.getLogger("mjxgrip").setLevel(logging.INFO)
     task = _task(size)
     full_gens = task.optimize.num_generations
     gens = int(
@@ -120,6 +124,11 @@ def bench_workflow(size: str) -> list[dict]:
             reselection_s=timing["reselection"],
             final_evaluation_s=timing["final_evaluation"],
             figures_and_report_s=timing["figures_and_report"],
+            figures_parts_s={
+                k: v
+                for k, v in timing.items()
+                if k.startswith("figures_") and k != "figures_and_report"
+            },
             wall_s=wall,
             projected_s_for_generations=full_gens,
             projected_wall_s=projected if gens != full_gens else wall,

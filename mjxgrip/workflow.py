@@ -483,13 +483,17 @@ def run(
     can_final = final_rate >= target
 
     fig1 = fig3 = None
+    stage_s: dict[str, float] = {}
     if primary:  # process 0 writes the files
+        t = time.perf_counter()
         geometry.export_finger_stl(
             best.finger._replace(**{k: v[0] for k, v in best.finger._asdict().items()}),
             task.finger.cut,
             out / "finger_optimized.stl",
             units="mm",
         )
+        stage_s["stl"] = time.perf_counter() - t
+        t = time.perf_counter()
         fig1 = _fig1(
             out / "fig1_overlay.png",
             task,
@@ -498,9 +502,12 @@ def run(
             f"{final_d['compensation_rate']:.1%} (target {target:.0%})",
             eval_key,
         )
+        stage_s["fig1"] = time.perf_counter() - t
+        t = time.perf_counter()
         steps = [("initial", init_design["theta_step_deg"])]
         steps.append(("optimized", final_design["theta_step_deg"]))
         fig3 = _fig3(out / "fig3_quantization.png", task, steps)
+        stage_s["fig3"] = time.perf_counter() - t
     lines = [
         "mjxgrip run: joint finger + vision design",
         f"task: part {task.part.kind}, finger cut {task.finger.cut}, target compensation "
@@ -580,6 +587,8 @@ def run(
             "reselection": t_reselect - t_opt,
             "final_evaluation": t_eval - t_reselect,
             "figures_and_report": time.perf_counter() - t_eval,
+            # its parts: the STL export, Fig. 1 (C MuJoCo rollouts of the final design), Fig. 3
+            **{f"figures_{k}": v for k, v in stage_s.items()},
         },
         "config": task_to_dict(task),
         "summary_text": summary,
