@@ -582,11 +582,13 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
         snaps = grasp.Snapshots(*(np.concatenate(xs, axis=1) for xs in zip(*parts, strict=True)))
     bar.close()
     sim_s = time.perf_counter() - t0
-    outc = grasp.classify(sc, task, snaps, batch.stroke, nominal=centre)
-    am = grasp.alignment_metrics(outc, perts)
-    box = np.asarray(
-        grasp.capability_box(np.asarray(outc.aligned).reshape((1,) + shape), task.perturb)
-    )[0]
+    outc = grasp.classify_host(sc, task, snaps, batch.stroke, nominal=centre)
+    with jax.default_device(jax.devices("cpu")[0]):  # one compile each, not one per operation
+        am = jax.jit(grasp.alignment_metrics)(outc, perts)
+        box = jax.jit(grasp.capability_box, static_argnums=1)(
+            outc.aligned.reshape((1,) + shape), task.perturb
+        )
+        box = np.asarray(box)[0]
     status = np.asarray(outc.status)[0]
     counts = {s.name.lower(): int((status == s).sum()) for s in grasp.Status}
     blank = float(params.length * params.width * params.depth)

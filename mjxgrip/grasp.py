@@ -45,6 +45,7 @@ __all__ = [
     "simulate_c",
     "simulate_mjx",
     "classify",
+    "classify_host",
     "alignment_metrics",
     "capability_box",
     "phase_steps",
@@ -175,6 +176,10 @@ def initial_qpos(scene: scene_lib.Scene, perturbations: jax.Array) -> jax.Array:
     return q.at[:, scene.lift_qpos_adr].set(scene_lib.APPROACH_HEIGHT_M)
 
 
+# Host (C engine) paths: one compile per scene and shape instead of one per jnp operation.
+_initial_qpos_host = jax.jit(initial_qpos, static_argnums=0)
+
+
 # ---------------------------------------------------------------------------------------------
 # Engines
 
@@ -227,7 +232,8 @@ def simulate_c(
     nstate = mujoco.mj_stateSize(m0, spec)
     qpos_off = mujoco.mj_stateSize(m0, mujoco.mjtState.mjSTATE_TIME)
     qvel_off = qpos_off + m0.nq
-    qpos0 = np.asarray(initial_qpos(scene, perts.reshape(-1, 3)), np.float64)
+    with jax.default_device(jax.devices("cpu")[0]):
+        qpos0 = np.asarray(_initial_qpos_host(scene, perts.reshape(-1, 3)), np.float64)
     d = datas[0]
     init = np.empty((qpos0.shape[0], nstate))
     for i, q in enumerate(qpos0):
@@ -547,6 +553,23 @@ def classify(
     aligned = (status == Status.SUCCESS) & within & ref_ok[..., None]
     err = jnp.where(finite[..., None], err, jnp.nan)
     return Outcomes(status, err, tilt_err, aligned, in_hand)
+
+
+def classify_host(
+    scene: scene_lib.Scene,
+    task: TaskSpec,
+    snaps: Snapshots,
+    stroke: Any,
+    nominal: int | None = 0,
+) -> Outcomes:
+    """`classify` for host-side snapshots (e.g. `simulate_c`'s): jitted once per scene, task
+    and shape on the CPU device, returns numpy Outcomes."""
+    with jax.default_device(jax.devices("cpu")[0]):
+        out = _classify_jit(scene, task, snaps, jnp.asarray(stroke, jnp.float32), nominal)
+        return jax.tree_util.tree_map(np.asarray, out)
+
+
+_classify_jit = jax.jit(classify, static_argnums=(0, 1, 4))
 
 
 def alignment_metrics(

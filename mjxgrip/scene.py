@@ -423,6 +423,10 @@ def apply_designs_mjx(mx: Any, scene: Scene, params: geometry.FingerParams) -> t
     return batched, in_axes
 
 
+# One compile per scene for the host (C engine) path, instead of one per jnp operation.
+_design_fields_host = jax.jit(design_fields, static_argnums=0)
+
+
 def apply_design_c(scene: Scene, params: geometry.FingerParams) -> mujoco.MjModel:
     """A copy of the scene's MjModel with one (unbatched) finger design applied.
 
@@ -431,7 +435,8 @@ def apply_design_c(scene: Scene, params: geometry.FingerParams) -> mujoco.MjMode
     which skips the pose of a geom that shares its body's frame. Both are redone for the design's
     boxes; stale, a box that moved out of its nominal bounds would miss its contacts."""
     m = copy.copy(scene.model)
-    fields = jax.tree_util.tree_map(np.asarray, design_fields(scene, params))
+    with jax.default_device(jax.devices("cpu")[0]):
+        fields = jax.tree_util.tree_map(np.asarray, _design_fields_host(scene, params))
     for name, value in fields.items():
         target = getattr(m, name)
         idx = _field_index(scene, name)

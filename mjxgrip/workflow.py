@@ -244,9 +244,8 @@ def _grid_outcomes(task: TaskSpec, design: api.Design, extra: np.ndarray) -> gra
     perts = np.concatenate([ctx.grid, extra]).astype(np.float32)[None]
     finger = jax.tree_util.tree_map(np.asarray, design.finger)
     snaps = grasp.simulate_c(ctx.scene, task, finger, perts, num_threads=task.engine.num_threads)
-    with jax.default_device(jax.devices("cpu")[0]):
-        out = grasp.classify(ctx.scene, task, snaps, finger.stroke, nominal=ctx.centre)
-    return jax.tree_util.tree_map(lambda x: np.asarray(x)[0], out)
+    out = grasp.classify_host(ctx.scene, task, snaps, finger.stroke, nominal=ctx.centre)
+    return jax.tree_util.tree_map(lambda x: x[0], out)
 
 
 def _fig1(path: Path, task: TaskSpec, design: api.Design, title: str, key: jax.Array) -> dict:
@@ -263,10 +262,12 @@ def _fig1(path: Path, task: TaskSpec, design: api.Design, title: str, key: jax.A
 
     ctx = api.task_context(task)
     step = jnp.asarray(design.vision.theta_step_rad)[0]
-    errors = vision.errors_for_step(ctx.table, step)
-    vis = np.asarray(
-        api._vision_perturbations(key, ctx, errors, task.align.num_compensation_grasps)
+    num = task.align.num_compensation_grasps
+    # jitted as one function: run op by op, its small ops compile one by one (slow on a GPU)
+    draw = jax.jit(
+        lambda k, s: api._vision_perturbations(k, ctx, vision.errors_for_step(ctx.table, s), num)
     )
+    vis = np.asarray(draw(key, step))
     out = _grid_outcomes(task, design, vis)
     g = ctx.grid.shape[0]
     shape = ctx.grid_shape
