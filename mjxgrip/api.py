@@ -314,9 +314,15 @@ def _rollouts(ctx: TaskContext, finger: geometry.FingerParams, perts: jax.Array)
     """Snapshots (D, P) for designs `finger` (D,) and per-design perturbations (D, P, 3)."""
     task, sc = ctx.task, ctx.scene
     if ctx.engine == "mjx":
-        bm, axes = scene_lib.apply_designs_mjx(ctx.mjx_model, sc, finger)
-        data = grasp.make_template_data(sc.model, ctx.impl, perts.shape[0] * perts.shape[1])
-        return grasp.simulate_mjx(bm, axes, sc, task, perts, data=data)
+        return grasp.simulate_designs_mjx(
+            ctx.mjx_model,
+            sc,
+            task,
+            finger,
+            perts,
+            impl=ctx.impl,
+            max_worlds=task.engine.max_worlds,
+        )
 
     d, p = perts.shape[0], perts.shape[1]
     nq, nv = sc.model.nq, sc.model.nv

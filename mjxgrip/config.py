@@ -279,11 +279,16 @@ class EngineSpec:
     # "auto": Warp on a GPU where warp-lang is installed, JAX otherwise
     impl: str = "auto"
     num_threads: int = 0  # C engine threads; 0 = all cores
+    # MJX worlds (designs x grasps) per rollout call; a larger batch runs in sequential chunks
+    # of whole designs inside the same compiled evaluation, which bounds the GPU memory (its
+    # buffers scale with the worlds of one call). 0 = no limit, all designs in one call.
+    max_worlds: int = 0
 
     def __post_init__(self):
         _check_choice("engine", "engine", self.engine, ("auto", "mjx", "c"))
         _check_choice("engine", "impl", self.impl, ("auto", "jax", "warp"))
         _check_range("engine", "num_threads", self.num_threads, 0, 4096)
+        _check_range("engine", "max_worlds", self.max_worlds, 0, 1 << 24)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -44,6 +44,8 @@ __all__ = [
     "initial_qpos",
     "simulate_c",
     "simulate_mjx",
+    "simulate_designs_mjx",
+    "designs_per_call",
     "classify",
     "classify_host",
     "alignment_metrics",
@@ -416,6 +418,72 @@ def simulate_mjx(
     pert_axis = 0 if perts.ndim == 3 else None
     with jax.named_scope("rollout"):
         return jax.vmap(per_design, in_axes=(in_axes, pert_axis))(mx, perts)
+
+
+def designs_per_call(num_designs: int, num_perturbations: int, max_worlds: int) -> int:
+    """Designs per MJX rollout call: all of them, or as many whole designs as fit `max_worlds`
+    worlds (at least one; 0 = no limit)."""
+    if max_worlds <= 0 or num_designs * num_perturbations <= max_worlds:
+        return num_designs
+    return max(1, min(num_designs, max_worlds // max(num_perturbations, 1)))
+
+
+def simulate_designs_mjx(
+    mx: Any,
+    scene: scene_lib.Scene,
+    task: TaskSpec,
+    params: geometry.FingerParams,
+    perturbations: jax.Array,
+    *,
+    impl: str,
+    max_worlds: int = 0,
+) -> Snapshots:
+    """MJX rollouts of finger designs `params` (D,): `apply_designs_mjx` + `simulate_mjx`, in
+    sequential chunks of whole designs when D x P exceeds `max_worlds` (`engine.max_worlds`).
+
+    A chunked batch gives each design the same rollouts as one call (up to float reordering);
+    it bounds the GPU memory (buffers scale with the worlds of one call) and runs the chunks
+    one after another in one `lax.map`, so the caller's jit still compiles once. The last chunk
+    is padded with copies of the last design, whose rollouts are dropped.
+
+    Args:
+      mx: the scene's unbatched mjx.Model (`put_model`).
+      scene, task: the scene and task (static).
+      params: FingerParams with leading axis (D,).
+      perturbations: (D, P, 3) per-design perturbations, or (P, 3) shared.
+      impl: the MJX implementation of `mx` ("jax" or "warp").
+      max_worlds: worlds per call; 0 = no limit.
+
+    Returns:
+      Snapshots with leading shape (D, P). Jit at the caller.
+    """
+    perts = jnp.asarray(perturbations, jnp.float32)
+    num_designs = int(jnp.shape(params.length)[0])
+    if perts.ndim == 2:
+        perts = jnp.broadcast_to(perts, (num_designs,) + perts.shape)
+    num_perts = perts.shape[1]
+    per_call = designs_per_call(num_designs, num_perts, max_worlds)
+
+    def run(finger, pp):
+        bm, axes = scene_lib.apply_designs_mjx(mx, scene, finger)
+        data = make_template_data(scene.model, impl, jnp.shape(finger.length)[0] * num_perts)
+        return simulate_mjx(bm, axes, scene, task, pp, data=data)
+
+    if per_call >= num_designs:
+        return run(params, perts)
+    chunks = -(-num_designs // per_call)
+    pad = chunks * per_call - num_designs
+
+    def split(x):
+        x = jnp.asarray(x)
+        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+        return x.reshape((chunks, per_call) + x.shape[1:])
+
+    finger_c = jax.tree_util.tree_map(split, params)
+    snaps = jax.lax.map(lambda args: run(*args), (finger_c, split(perts)))
+    return jax.tree_util.tree_map(
+        lambda x: x.reshape((chunks * per_call,) + x.shape[2:])[:num_designs], snaps
+    )
 
 
 def _warp_lost_physics() -> int:

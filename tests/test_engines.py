@@ -141,6 +141,39 @@ def test_flat_world_rollouts_equal_designs_x_perturbations(short_task, compiled)
     assert abs(y_flat[0]) < 0.5e-3 and abs(y_flat[2]) > 1.5e-3
 
 
+def test_designs_per_call_chunks_whole_designs():
+    assert grasp.designs_per_call(32, 1024, 0) == 32  # no limit
+    assert grasp.designs_per_call(32, 1024, 32768) == 32  # fits
+    assert grasp.designs_per_call(64, 1024, 32768) == 32
+    assert grasp.designs_per_call(5, 1024, 3000) == 2
+    assert grasp.designs_per_call(4, 70000, 32768) == 1  # one design always runs whole
+
+
+def test_chunked_design_batches_equal_one_call(short_task, compiled):
+    """`engine.max_worlds` splits a design batch into sequential chunks (the last one padded):
+    each design gets the same rollouts as in one call, in the right order."""
+    from mujoco import mjx
+
+    sc, fn, _ = compiled
+    params = _designs(short_task, [4.5, 4.0, 0.0, 5.0])
+    mx = mjx.put_model(sc.model)
+    # 4 designs x 2 grasps with at most 6 worlds per call: chunks of 3 designs, the second
+    # padded with two copies of design 3
+    chunked = jax.jit(
+        lambda p, q: grasp.simulate_designs_mjx(mx, sc, short_task, p, q, impl="jax", max_worlds=6)
+    )(params, PERTS)
+    whole = fn(params, PERTS)
+    oc, ow = (grasp.classify(sc, short_task, s, params.stroke) for s in (chunked, whole))
+    assert np.asarray(oc.status).shape == (4, 2)
+    np.testing.assert_array_equal(np.asarray(oc.status), np.asarray(ow.status))
+    err = np.abs(np.asarray(oc.in_hand) - np.asarray(ow.in_hand))
+    assert err[..., :2].max() < 0.1e-3 and err[..., 2].max() < 0.2 * DEG
+    # the designs differ at the 2 mm offset (a deep groove centres, the flat finger does not),
+    # so a design paired with another chunk's rollouts would show here
+    y = np.asarray(oc.in_hand)[:, 1, 1]
+    assert abs(y[0]) < 0.5e-3 and abs(y[2]) > 1.5e-3
+
+
 def _warp_ready() -> bool:
     import importlib.util
 
