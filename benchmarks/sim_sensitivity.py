@@ -72,7 +72,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         snaps = grasp.simulate_c(sc, task, params, run_perts)
         secs = time.perf_counter() - t0
-        out = grasp.classify(sc, task, snaps, params.stroke, nominal=centre)
+        out = grasp.classify_host(sc, task, snaps, params.stroke, nominal=centre)
         aligned, status = np.asarray(out.aligned), np.asarray(out.status)
         rec = {
             "variant": name,

@@ -39,6 +39,7 @@ import numpy as np
 from mjxgrip import geometry, grasp, optimize
 from mjxgrip import scene as scene_lib
 from mjxgrip.config import ConfigError, OptimizeSpec, TaskSpec, task_to_dict
+from mjxgrip.parallel import host_jit
 
 log = logging.getLogger("mjxgrip")
 
@@ -591,12 +592,10 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
     bar.close()
     sim_s = time.perf_counter() - t0
     outc = grasp.classify_host(sc, task, snaps, batch.stroke, nominal=centre)
-    with jax.default_device(jax.devices("cpu")[0]):  # one compile each, not one per operation
-        am = jax.jit(grasp.alignment_metrics)(outc, perts)
-        box = jax.jit(grasp.capability_box, static_argnums=1)(
-            outc.aligned.reshape((1,) + shape), task.perturb
-        )
-        box = np.asarray(box)[0]
+    am = host_jit(grasp.alignment_metrics)(outc, perts)
+    box = host_jit(grasp.capability_box, static_argnums=1)(
+        outc.aligned.reshape((1,) + shape), task.perturb
+    )[0]
     status = np.asarray(outc.status)[0]
     counts = {s.name.lower(): int((status == s).sum()) for s in grasp.Status}
     blank = float(params.length * params.width * params.depth)

@@ -30,7 +30,7 @@ import numpy as np
 from mjxgrip import geometry
 from mjxgrip import scene as scene_lib
 from mjxgrip.config import ConfigError, PerturbSpec, TaskSpec
-from mjxgrip.parallel import map_prefix
+from mjxgrip.parallel import host_jit, map_prefix
 
 __all__ = [
     "Status",
@@ -178,8 +178,7 @@ def initial_qpos(scene: scene_lib.Scene, perturbations: jax.Array) -> jax.Array:
     return q.at[:, scene.lift_qpos_adr].set(scene_lib.APPROACH_HEIGHT_M)
 
 
-# Host (C engine) paths: one compile per scene and shape instead of one per jnp operation.
-_initial_qpos_host = jax.jit(initial_qpos, static_argnums=0)
+_initial_qpos_host = host_jit(initial_qpos, static_argnums=0)  # the C engine's path
 
 
 # ---------------------------------------------------------------------------------------------
@@ -234,8 +233,7 @@ def simulate_c(
     nstate = mujoco.mj_stateSize(m0, spec)
     qpos_off = mujoco.mj_stateSize(m0, mujoco.mjtState.mjSTATE_TIME)
     qvel_off = qpos_off + m0.nq
-    with jax.default_device(jax.devices("cpu")[0]):
-        qpos0 = np.asarray(_initial_qpos_host(scene, perts.reshape(-1, 3)), np.float64)
+    qpos0 = _initial_qpos_host(scene, perts.reshape(-1, 3)).astype(np.float64)
     d = datas[0]
     init = np.empty((qpos0.shape[0], nstate))
     for i, q in enumerate(qpos0):
@@ -632,12 +630,10 @@ def classify_host(
 ) -> Outcomes:
     """`classify` for host-side snapshots (e.g. `simulate_c`'s): jitted once per scene, task
     and shape on the CPU device, returns numpy Outcomes."""
-    with jax.default_device(jax.devices("cpu")[0]):
-        out = _classify_jit(scene, task, snaps, jnp.asarray(stroke, jnp.float32), nominal)
-        return jax.tree_util.tree_map(np.asarray, out)
+    return _classify_host(scene, task, snaps, np.asarray(stroke, np.float32), nominal)
 
 
-_classify_jit = jax.jit(classify, static_argnums=(0, 1, 4))
+_classify_host = host_jit(classify, static_argnums=(0, 1, 4))
 
 
 def alignment_metrics(

@@ -87,6 +87,7 @@ __all__ = [
     "ShardedObjective",
     "replicate",
     "to_host",
+    "host_jit",
     "sharded_generation_step",
     "sharded_compiled",
     "map_prefix",
@@ -653,6 +654,20 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
         return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
 
     return jax.tree.map(put, tree)
+
+
+def host_jit(fn: Callable, **jit_kwargs) -> Callable:
+    """`fn` jitted (`jax.jit(fn, **jit_kwargs)`) and run on the CPU device, with NumPy results:
+    for host-side code (the C engine, reports) that would otherwise run jnp op by op, one
+    compile per operation (slow, and on a GPU machine it would also move the data there)."""
+    jitted = jax.jit(fn, **jit_kwargs)
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        with jax.default_device(jax.devices("cpu")[0]):
+            return jax.tree.map(np.asarray, jitted(*args, **kwargs))
+
+    return run
 
 
 def to_host(tree: Any) -> Any:

@@ -40,6 +40,7 @@ import numpy as np
 
 from mjxgrip import geometry
 from mjxgrip.config import ConfigError, FingerSpec, TaskSpec
+from mjxgrip.parallel import host_jit
 
 __all__ = [
     "Scene",
@@ -423,8 +424,7 @@ def apply_designs_mjx(mx: Any, scene: Scene, params: geometry.FingerParams) -> t
     return batched, in_axes
 
 
-# One compile per scene for the host (C engine) path, instead of one per jnp operation.
-_design_fields_host = jax.jit(design_fields, static_argnums=0)
+_design_fields_host = host_jit(design_fields, static_argnums=0)  # the C engine's path
 
 
 def apply_design_c(scene: Scene, params: geometry.FingerParams) -> mujoco.MjModel:
@@ -435,8 +435,7 @@ def apply_design_c(scene: Scene, params: geometry.FingerParams) -> mujoco.MjMode
     which skips the pose of a geom that shares its body's frame. Both are redone for the design's
     boxes; stale, a box that moved out of its nominal bounds would miss its contacts."""
     m = copy.copy(scene.model)
-    with jax.default_device(jax.devices("cpu")[0]):
-        fields = jax.tree_util.tree_map(np.asarray, _design_fields_host(scene, params))
+    fields = _design_fields_host(scene, params)
     for name, value in fields.items():
         target = getattr(m, name)
         idx = _field_index(scene, name)

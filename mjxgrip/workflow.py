@@ -19,6 +19,7 @@ optimize.max_theta_step_deg]); the other finger parameters stay at the task's va
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -231,6 +232,16 @@ def _design_dict(design: api.Design, task: TaskSpec) -> dict[str, Any]:
     out["theta_step_deg"] = math.degrees(float(np.asarray(design.vision.theta_step_rad)[0]))
     out["cut"] = task.finger.cut
     return out
+
+
+@contextlib.contextmanager
+def _timed(seconds: dict[str, float], name: str):
+    """Time the block into seconds[name]."""
+    t = time.perf_counter()
+    try:
+        yield
+    finally:
+        seconds[name] = time.perf_counter() - t
 
 
 def _grid_outcomes(task: TaskSpec, design: api.Design, extra: np.ndarray) -> grasp.Outcomes:
@@ -486,29 +497,26 @@ def run(
     fig1 = fig3 = None
     stage_s: dict[str, float] = {}
     if primary:  # process 0 writes the files
-        t = time.perf_counter()
-        geometry.export_finger_stl(
-            best.finger._replace(**{k: v[0] for k, v in best.finger._asdict().items()}),
-            task.finger.cut,
-            out / "finger_optimized.stl",
-            units="mm",
-        )
-        stage_s["stl"] = time.perf_counter() - t
-        t = time.perf_counter()
-        fig1 = _fig1(
-            out / "fig1_overlay.png",
-            task,
-            best,
-            f"optimized: step {final_design['theta_step_deg']:.2f} deg, compensation "
-            f"{final_d['compensation_rate']:.1%} (target {target:.0%})",
-            eval_key,
-        )
-        stage_s["fig1"] = time.perf_counter() - t
-        t = time.perf_counter()
-        steps = [("initial", init_design["theta_step_deg"])]
-        steps.append(("optimized", final_design["theta_step_deg"]))
-        fig3 = _fig3(out / "fig3_quantization.png", task, steps)
-        stage_s["fig3"] = time.perf_counter() - t
+        with _timed(stage_s, "stl"):
+            geometry.export_finger_stl(
+                best.finger._replace(**{k: v[0] for k, v in best.finger._asdict().items()}),
+                task.finger.cut,
+                out / "finger_optimized.stl",
+                units="mm",
+            )
+        with _timed(stage_s, "fig1"):
+            fig1 = _fig1(
+                out / "fig1_overlay.png",
+                task,
+                best,
+                f"optimized: step {final_design['theta_step_deg']:.2f} deg, compensation "
+                f"{final_d['compensation_rate']:.1%} (target {target:.0%})",
+                eval_key,
+            )
+        with _timed(stage_s, "fig3"):
+            steps = [("initial", init_design["theta_step_deg"])]
+            steps.append(("optimized", final_design["theta_step_deg"]))
+            fig3 = _fig3(out / "fig3_quantization.png", task, steps)
     lines = [
         "mjxgrip run: joint finger + vision design",
         f"task: part {task.part.kind}, finger cut {task.finger.cut}, target compensation "
