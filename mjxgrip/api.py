@@ -386,8 +386,9 @@ def evaluate_batch(key: jax.Array, design: Design, *, task: TaskSpec) -> Metrics
 
     Pure and un-jitted (jit it at the top, with `task` static); works under jit, vmap and
     lax.scan and traces once per task and batch size. On the MJX engine all D x (grid +
-    compensation grasps) rollouts run as one batch of worlds; `engine.max_worlds` caps the
-    worlds per call (sequential chunks of whole designs, same rollouts) to bound GPU memory.
+    compensation grasps) rollouts run as batches of worlds: `engine.max_worlds` (16384) caps the
+    worlds per call (sequential chunks of whole designs, same rollouts), which bounds the GPU
+    memory and keeps MuJoCo Warp at its fastest batch.
 
     Args:
       key: PRNG key; draws the grasp perturbations from each design's vision errors (the same

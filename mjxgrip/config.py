@@ -280,9 +280,12 @@ class EngineSpec:
     impl: str = "auto"
     num_threads: int = 0  # C engine threads; 0 = all cores
     # MJX worlds (designs x grasps) per rollout call; a larger batch runs in sequential chunks
-    # of whole designs inside the same compiled evaluation, which bounds the GPU memory (its
-    # buffers scale with the worlds of one call). 0 = no limit, all designs in one call.
-    max_worlds: int = 0
+    # of whole designs inside the same compiled evaluation, which also bounds the GPU memory
+    # (its buffers scale with the worlds of one call). 0 = no limit, all designs in one call.
+    # 16384: MuJoCo Warp's fastest batch of the default scene on an H100 (rollouts/s at 4096,
+    # 8192, 16384, 32768, 65536 worlds: 5328, 6622, 6884, 5120, 4020; benchmarks/RESULTS.md),
+    # so the default task's 32 x 1024 worlds run as two calls of 16 designs.
+    max_worlds: int = 16384
 
     def __post_init__(self):
         _check_choice("engine", "engine", self.engine, ("auto", "mjx", "c"))

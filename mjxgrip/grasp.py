@@ -419,11 +419,14 @@ def simulate_mjx(
 
 
 def designs_per_call(num_designs: int, num_perturbations: int, max_worlds: int) -> int:
-    """Designs per MJX rollout call: all of them, or as many whole designs as fit `max_worlds`
-    worlds (at least one; 0 = no limit)."""
+    """Designs per MJX rollout call: all of them, or whole designs in the fewest calls of at
+    most `max_worlds` worlds (at least one design per call; 0 = no limit), spread evenly over
+    those calls so that the last one carries as little padding as possible."""
     if max_worlds <= 0 or num_designs * num_perturbations <= max_worlds:
         return num_designs
-    return max(1, min(num_designs, max_worlds // max(num_perturbations, 1)))
+    fit = max(1, min(num_designs, max_worlds // max(num_perturbations, 1)))
+    calls = -(-num_designs // fit)
+    return -(-num_designs // calls)
 
 
 def simulate_designs_mjx(

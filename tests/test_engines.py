@@ -144,9 +144,19 @@ def test_flat_world_rollouts_equal_designs_x_perturbations(short_task, compiled)
 def test_designs_per_call_chunks_whole_designs():
     assert grasp.designs_per_call(32, 1024, 0) == 32  # no limit
     assert grasp.designs_per_call(32, 1024, 32768) == 32  # fits
+    assert grasp.designs_per_call(32, 1024, 16384) == 16  # the default: two calls
     assert grasp.designs_per_call(64, 1024, 32768) == 32
-    assert grasp.designs_per_call(5, 1024, 3000) == 2
+    assert grasp.designs_per_call(5, 1024, 3000) == 2  # 3 calls of 2, 2, 1 (+1 padded)
+    # the fewest calls, evenly filled: 20 designs at <= 16 per call run as 2 x 10, not 16 + 4
+    assert grasp.designs_per_call(20, 1024, 16384) == 10
+    assert grasp.designs_per_call(33, 1024, 16384) == 11
     assert grasp.designs_per_call(4, 70000, 32768) == 1  # one design always runs whole
+    for d in range(1, 70):
+        for fit in range(1, 20):
+            per = grasp.designs_per_call(d, 1000, fit * 1000)
+            calls = -(-d // per)
+            assert per <= fit and calls == -(-d // min(fit, d))  # within the cap, fewest calls
+            assert calls * per - d < calls  # padding below one design per call
 
 
 def test_chunked_design_batches_equal_one_call(short_task, compiled):
@@ -155,23 +165,28 @@ def test_chunked_design_batches_equal_one_call(short_task, compiled):
     from mujoco import mjx
 
     sc, fn, _ = compiled
-    params = _designs(short_task, [4.5, 4.0, 0.0, 5.0])
+    depths = [4.5, 4.0, 0.0, 5.0, 0.0]
+    params = _designs(short_task, depths)
     mx = mjx.put_model(sc.model)
-    # 4 designs x 2 grasps with at most 6 worlds per call: chunks of 3 designs, the second
-    # padded with two copies of design 3
+    # 5 designs x 2 grasps with at most 6 worlds per call: two chunks of 3 designs, the second
+    # padded with a copy of design 4
+    assert grasp.designs_per_call(5, 2, 6) == 3
     chunked = jax.jit(
         lambda p, q: grasp.simulate_designs_mjx(mx, sc, short_task, p, q, impl="jax", max_worlds=6)
     )(params, PERTS)
-    whole = fn(params, PERTS)
+    # the reference: the shared 4-design compile; design 4 is design 2 again (the flat finger)
+    whole = fn(_designs(short_task, depths[:4]), PERTS)
+    whole = jax.tree_util.tree_map(lambda x: np.asarray(x)[[0, 1, 2, 3, 2]], whole)
     oc, ow = (grasp.classify(sc, short_task, s, params.stroke) for s in (chunked, whole))
-    assert np.asarray(oc.status).shape == (4, 2)
+    assert np.asarray(oc.status).shape == (5, 2)
     np.testing.assert_array_equal(np.asarray(oc.status), np.asarray(ow.status))
     err = np.abs(np.asarray(oc.in_hand) - np.asarray(ow.in_hand))
     assert err[..., :2].max() < 0.1e-3 and err[..., 2].max() < 0.2 * DEG
     # the designs differ at the 2 mm offset (a deep groove centres, the flat finger does not),
     # so a design paired with another chunk's rollouts would show here
     y = np.asarray(oc.in_hand)[:, 1, 1]
-    assert abs(y[0]) < 0.5e-3 and abs(y[2]) > 1.5e-3
+    assert abs(y[0]) < 0.5e-3 and abs(y[2]) > 1.5e-3 and abs(y[3]) < 0.5e-3
+    assert abs(y[4]) > 1.5e-3
 
 
 def _warp_ready() -> bool:
