@@ -10,10 +10,15 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import pkgutil
 import re
 import sys
 from pathlib import Path
+
+# Benchmarks time the task preparation as a first run does: without the on-disk vision cache,
+# unless MJXGRIP_CACHE_DIR names one (to time a cached run).
+os.environ.setdefault("MJXGRIP_CACHE_DIR", "off")
 
 
 def discover() -> dict:

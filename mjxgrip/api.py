@@ -107,6 +107,8 @@ class TaskContext:
     centre: int  # index of the nominal (unperturbed) grasp in the grid
     table: Any  # vision.VisionTable
     runtime_model: Any  # vision.RuntimeModel
+    # where table and runtime_model came from: {"source": "computed" | "cache", "path", ...}
+    vision_source: dict[str, Any]
     volume_limit_m3: float
 
     def __hash__(self):
@@ -195,10 +197,21 @@ def _vision_key(task: TaskSpec) -> TaskSpec:
 
 
 @functools.lru_cache(maxsize=4)
-def _vision_state(vtask: TaskSpec) -> tuple[Any, Any]:
-    from mjxgrip import vision
+def _vision_state(vtask: TaskSpec) -> tuple[Any, Any, dict[str, Any]]:
+    """(VisionTable, RuntimeModel, where they came from) of a vision task: from the on-disk
+    cache (`mjxgrip.cache`) when this machine has computed them before, else computed now."""
+    from mjxgrip import cache, vision
 
     t0 = time.perf_counter()
+    cached = cache.load_vision_state(vtask)
+    if cached is not None:
+        log.info(
+            "vision table and runtime model loaded from %s (written %s) in %.1f s",
+            cached[2]["path"],
+            cached[2]["written"],
+            time.perf_counter() - t0,
+        )
+        return cached
     table = vision.build_vision_table(
         jax.random.key(vtask.vision.seed),
         vtask,
@@ -216,7 +229,7 @@ def _vision_state(vtask: TaskSpec) -> tuple[Any, Any]:
         t1 - t0,
         t2 - t1,
     )
-    return table, model
+    return table, model, cache.save_vision_state(vtask, table, model)
 
 
 def task_context(task: TaskSpec) -> TaskContext:
@@ -237,7 +250,7 @@ def _task_context(task: TaskSpec) -> TaskContext:
         mx = grasp.put_model(sc.model, impl)
     grid, shape = grasp.grid_perturbations(task.perturb)
     centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
-    table, runtime_model = _vision_state(_vision_key(task))
+    table, runtime_model, vision_source = _vision_state(_vision_key(task))
     p0 = geometry.FingerParams.from_spec(task.finger)
     blank = float(p0.length * p0.width * p0.depth)
     return TaskContext(
@@ -251,6 +264,7 @@ def _task_context(task: TaskSpec) -> TaskContext:
         centre=centre,
         table=table,
         runtime_model=runtime_model,
+        vision_source=vision_source,
         volume_limit_m3=2.0 * blank,
     )
 

@@ -427,9 +427,13 @@ def run(
         f"{task.align.num_vision_scenes} scenes, runtime model)...",
         flush=True,
     )
+    from mjxgrip.vision import runtime_model_to_dict
+
     t0 = time.perf_counter()
-    api.task_context(task)
+    ctx = api.task_context(task)
     prep_s = time.perf_counter() - t0
+    if ctx.vision_source["source"] == "cache":
+        print(f"vision table and runtime model from the cache: {ctx.vision_source['path']}")
 
     objective = JointObjective(task)
     mesh = population_mesh(task)
@@ -559,7 +563,11 @@ def run(
     if budget_msg:
         lines.append(budget_msg)
     wall = time.perf_counter() - t_start
-    lines.append(f"wall time {wall:.0f} s (task preparation {prep_s:.0f} s)")
+    cached = "; vision table and runtime model from the cache"
+    lines.append(
+        f"wall time {wall:.0f} s (task preparation {prep_s:.0f} s"
+        f"{cached if ctx.vision_source['source'] == 'cache' else ''})"
+    )
     summary = "\n".join(lines)
     report = {
         "decision": {
@@ -588,6 +596,11 @@ def run(
             "pareto_front": res.pareto,
         },
         "budget": budget_msg,
+        # where the vision table and the runtime model came from (mjxgrip.cache)
+        "vision_state": {
+            **ctx.vision_source,
+            "runtime_model": runtime_model_to_dict(ctx.runtime_model),
+        },
         "timing_s": {
             "wall": wall,
             "task_preparation": prep_s,

@@ -8,6 +8,10 @@ import os
 if os.environ.get("MJXGRIP_TEST_GPU") != "1":
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
+# Tests compute every task's vision state (no on-disk cache from earlier runs); the cache's
+# own tests point MJXGRIP_CACHE_DIR at a temporary folder.
+os.environ["MJXGRIP_CACHE_DIR"] = "off"
+
 import pytest  # noqa: E402
 
 

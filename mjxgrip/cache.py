@@ -1,0 +1,170 @@
+"""On-disk cache of a task's vision state: the vision table and the runtime model.
+
+Both depend only on the task's vision side (`api._vision_key`), not on the finger, and take
+most of a task's preparation: on an H100 the 1000-scene table took 18.7 s and the OpenCV runtime
+model 16.2 s of 38.9 s (benchmarks/RESULTS.md). A later run of a task with the same vision side
+loads them instead.
+
+The entry's key covers everything the values depend on: the vision task (its repr, and the
+bytes of a mesh part's file), the source of the code that computes them (mjxgrip's vision
+package, kernels, geometry and config), the versions of mjxgrip, JAX and OpenCV, the JAX device
+(a GPU's table differs from a CPU's in the last float bits) and the CPU (the runtime model is
+timed on it). So a cached run gives what a fresh run on that machine gives, except that the
+runtime model is the first run's measurement rather than a new one.
+
+Location: `$MJXGRIP_CACHE_DIR`, else `$XDG_CACHE_HOME/mjxgrip`, else `~/.cache/mjxgrip`;
+`MJXGRIP_CACHE_DIR=off` turns the cache off. An unreadable or mismatched entry is computed
+again and replaced (with a warning); a cache that cannot be written is skipped with a warning.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import functools
+import hashlib
+import json
+import logging
+import os
+import platform
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+log = logging.getLogger("mjxgrip")
+
+# bump when the stored layout changes
+FORMAT = 1
+_OFF = ("off", "0", "false", "no", "none")
+_TABLE_ARRAYS = ("scores", "xy", "fine_angles", "truth")
+_TABLE_STATIC = ("fine_step_rad", "range_rad", "gross_angle_rad", "gross_position_m")
+
+
+def cache_dir() -> Path | None:
+    """The cache folder, or None when `MJXGRIP_CACHE_DIR` is "off"."""
+    env = os.environ.get("MJXGRIP_CACHE_DIR")
+    if env is not None:
+        return None if env.strip().lower() in _OFF or not env.strip() else Path(env).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "mjxgrip"
+
+
+@functools.lru_cache(maxsize=1)
+def _code_digest() -> str:
+    """sha256 of the source files the vision state is computed by."""
+    import mjxgrip
+    import mjxgrip.kernels
+
+    root = Path(mjxgrip.__file__).parent
+    files = sorted(
+        [*(root / "vision").glob("*.py"), *Path(mjxgrip.kernels.__file__).parent.glob("*.py")]
+    ) + [root / "geometry.py", root / "config.py", root / "api.py", Path(__file__)]
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _file_digest(path: str) -> str:
+    try:
+        return hashlib.sha256(Path(path).expanduser().read_bytes()).hexdigest()
+    except OSError:
+        return "unreadable"
+
+
+def vision_key(vtask: Any) -> tuple[str, dict[str, Any]]:
+    """(digest, what it is made of) of a vision task's cache entry on this machine."""
+    import cv2
+
+    import mjxgrip
+
+    dev = jax.devices()[0]
+    meta = {
+        "format": FORMAT,
+        "task": repr(vtask),
+        "part_file": _file_digest(vtask.part.path) if vtask.part.kind == "mesh" else "",
+        "code": _code_digest(),
+        "mjxgrip": mjxgrip.__version__,
+        "jax": jax.__version__,
+        "opencv": cv2.__version__,
+        "device": f"{dev.platform}:{dev.device_kind}",
+        "cpu": f"{_cpu_name()} x{os.cpu_count()}",
+    }
+    digest = hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()
+    return digest, meta
+
+
+def _entry(folder: Path, digest: str) -> Path:
+    return folder / f"vision-{digest[:24]}.npz"
+
+
+def load_vision_state(vtask: Any) -> tuple[Any, Any, dict[str, Any]] | None:
+    """The cached (VisionTable, RuntimeModel, info) of a vision task, or None."""
+    from mjxgrip import vision
+
+    folder = cache_dir()
+    if folder is None:
+        return None
+    digest, meta = vision_key(vtask)
+    path = _entry(folder, digest)
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            stored = json.loads(str(z["meta"]))
+            if stored["key"] != meta:
+                raise ValueError("its key differs from this task's")
+            arrays = {k: jnp.asarray(z[k]) for k in _TABLE_ARRAYS}
+        table = vision.VisionTable(**arrays, **{k: stored["table"][k] for k in _TABLE_STATIC})
+        model = vision.runtime_model_from_dict(stored["runtime_model"])
+    except Exception as e:  # noqa: BLE001 - any unreadable entry is recomputed
+        log.warning("vision cache entry %s is unusable (%s): computing it again", path, e)
+        return None
+    return table, model, {"source": "cache", "path": str(path), "written": stored["written"]}
+
+
+def save_vision_state(vtask: Any, table: Any, model: Any) -> dict[str, Any]:
+    """Store a vision task's state; returns the info for the report (where it went)."""
+    from mjxgrip import vision
+
+    info: dict[str, Any] = {"source": "computed", "path": None}
+    folder = cache_dir()
+    if folder is None:
+        return info
+    digest, meta = vision_key(vtask)
+    path = _entry(folder, digest)
+    stored = {
+        "key": meta,
+        "written": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "table": {k: float(getattr(table, k)) for k in _TABLE_STATIC},
+        "runtime_model": vision.runtime_model_to_dict(model),
+    }
+    arrays = {k: np.asarray(getattr(table, k)) for k in _TABLE_ARRAYS}
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:
+            np.savez(f, meta=np.asarray(json.dumps(stored)), **arrays)
+        os.replace(tmp, path)  # atomic: a concurrent reader sees the old entry or the new one
+    except OSError as e:
+        log.warning("could not write the vision cache %s (%s): continuing without it", path, e)
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        return info
+    info["path"] = str(path)
+    return info
