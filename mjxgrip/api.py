@@ -395,6 +395,25 @@ def _vision_stats(table, errors: jax.Array, step: jax.Array) -> tuple[jax.Array,
     )
 
 
+def _vision_side(ctx: TaskContext, step: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Matcher errors (D, S, 3), template counts (D,) and runtime per pick (D,) of steps (D,)."""
+    from mjxgrip import vision
+
+    errors = jax.vmap(lambda s: vision.errors_for_step(ctx.table, s))(step)
+    num_t = vision.num_templates_for_step(step, ctx.table.range_rad)
+    return errors, num_t, vision.predict_runtime_s(ctx.runtime_model, num_t)
+
+
+def _manufacturing(ctx: TaskContext, finger: geometry.FingerParams) -> tuple[jax.Array, ...]:
+    """Stress index, volume index and sanity flag (D,) of fingers (D,)."""
+    cut = ctx.task.finger.cut
+    return (
+        geometry.stress_index(finger, cut, ctx.task.align.stress_limit_mpa * 1e6),
+        geometry.volume_index(finger, cut, ctx.volume_limit_m3),
+        geometry.finger_sanity(finger, cut),
+    )
+
+
 def evaluate_batch(key: jax.Array, design: Design, *, task: TaskSpec) -> Metrics:
     """Evaluate a batch of joint finger + vision designs.
 
@@ -416,18 +435,13 @@ def evaluate_batch(key: jax.Array, design: Design, *, task: TaskSpec) -> Metrics
     Returns:
       `Metrics` with leading axis (D,).
     """
-    from mjxgrip import vision
-
     ctx = task_context(task)
     finger, step = design.finger, jnp.asarray(design.vision.theta_step_rad, jnp.float32)
     num_designs = step.shape[0]
-    cut = task.finger.cut
 
     with jax.named_scope("vision"):
-        errors = jax.vmap(lambda s: vision.errors_for_step(ctx.table, s))(step)  # (D, S, 3)
+        errors, num_t, runtime = _vision_side(ctx, step)
         stats = jax.vmap(lambda e, s: _vision_stats(ctx.table, e, s))(errors, step)
-        num_t = vision.num_templates_for_step(step, ctx.table.range_rad)
-        runtime = vision.predict_runtime_s(ctx.runtime_model, num_t)
 
     with jax.named_scope("perturb"):
         nv = task.align.num_compensation_grasps
@@ -449,9 +463,7 @@ def evaluate_batch(key: jax.Array, design: Design, *, task: TaskSpec) -> Metrics
         comp = out.aligned[:, g:].mean(-1)
 
     with jax.named_scope("manufacturing"):
-        stress = geometry.stress_index(finger, cut, task.align.stress_limit_mpa * 1e6)
-        volume = geometry.volume_index(finger, cut, ctx.volume_limit_m3)
-        sane = geometry.finger_sanity(finger, cut)
+        stress, volume, sane = _manufacturing(ctx, finger)
 
     objective = optimize.joint_objective(
         runtime, comp, stress, sane, target_rate=task.align.target_rate, spec=task.optimize
@@ -474,6 +486,44 @@ def evaluate_batch(key: jax.Array, design: Design, *, task: TaskSpec) -> Metrics
         sane=sane,
         objective=objective,
     )
+
+
+def compensation_draws(keys: jax.Array, design: Design, *, task: TaskSpec) -> dict[str, jax.Array]:
+    """Compensation rates of designs on several draws of vision-drawn grasps, without the grid.
+
+    For each key the same grasps as `evaluate_batch(key, design, task=task)` draws, all draws in
+    one batch of rollouts plus each design's nominal grasp (the reference of its in-hand pose),
+    so `compensation_rate[:, k]` is `evaluate_batch`'s for `keys[k]`, for about half the
+    rollouts where only the rate matters (the final design's re-selection). Pure and un-jitted,
+    like `evaluate_batch`.
+
+    Args:
+      keys: (K,) PRNG keys, one per draw.
+      design: `Design` with leading batch axis (D,).
+      task: the task (static).
+
+    Returns:
+      {"compensation_rate": (D, K), "runtime_s", "stress_index", "sane": (D,)}.
+    """
+    ctx = task_context(task)
+    finger, step = design.finger, jnp.asarray(design.vision.theta_step_rad, jnp.float32)
+    num_designs, num_draws = step.shape[0], keys.shape[0]
+    nv = task.align.num_compensation_grasps
+    errors, _, runtime = _vision_side(ctx, step)
+    vis = jax.vmap(lambda k: jax.vmap(lambda e: _vision_perturbations(k, ctx, e, nv))(errors))(
+        keys
+    )  # (K, D, nv, 3)
+    vis = jnp.moveaxis(vis, 0, 1).reshape(num_designs, num_draws * nv, 3)
+    nominal = jnp.broadcast_to(jnp.asarray(ctx.grid[ctx.centre]), (num_designs, 1, 3))
+    snaps = _rollouts(ctx, finger, jnp.concatenate([nominal, vis], axis=1))
+    out = grasp.classify(ctx.scene, task, snaps, finger.stroke, nominal=0)
+    stress, _, sane = _manufacturing(ctx, finger)
+    return {
+        "compensation_rate": out.aligned[:, 1:].reshape(num_designs, num_draws, nv).mean(-1),
+        "runtime_s": runtime,
+        "stress_index": stress,
+        "sane": sane,
+    }
 
 
 # ---------------------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ optimize.max_theta_step_deg]); the other finger parameters stay at the task's va
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
 import time
@@ -131,9 +132,33 @@ def num_grasps(task: TaskSpec) -> int:
 RESELECT_TAG = 0x5E1EC7
 
 
+@functools.lru_cache(maxsize=8)
+def compiled_draws(task: TaskSpec) -> Callable[[jax.Array, jax.Array], dict[str, Any]]:
+    """`api.compensation_draws` on unit-space candidates, jitted once per task:
+    `(keys (K,), unit (B, n)) -> {"compensation_rate": (B, K), "runtime_s", ...}`."""
+    return jax.jit(
+        lambda keys, unit: api.compensation_draws(keys, unit_to_design(unit, task), task=task)
+    )
+
+
+def draws_from_evaluate(
+    evaluate_unit: Callable[[jax.Array, jax.Array], Any],
+) -> Callable[[jax.Array, jax.Array], dict[str, Any]]:
+    """`compiled_draws`'s contract from a whole evaluation `(key, unit) -> (fitness, aux)`, one
+    call per key (the multi-device path, whose evaluation is already sharded)."""
+
+    def draws(keys, unit):
+        aux = [parallel.to_host(evaluate_unit(k, unit)[1]) for k in keys]
+        out = {k: np.asarray(aux[0][k]) for k in ("runtime_s", "stress_index", "sane")}
+        out["compensation_rate"] = np.stack([a["compensation_rate"] for a in aux], -1)
+        return out
+
+    return draws
+
+
 def reselect(
     task: TaskSpec,
-    evaluate_unit: Callable[[jax.Array, jax.Array], Any],
+    evaluate_draws: Callable[[jax.Array, jax.Array], Any],
     history: list[optimize.GenerationRecord],
     x0: np.ndarray,
 ) -> dict[str, Any] | None:
@@ -149,7 +174,9 @@ def reselect(
 
     Args:
       task: the task.
-      evaluate_unit: the optimizer's compiled evaluation, `(key, unit (B, n)) -> (fitness, aux)`.
+      evaluate_draws: `(keys (K,), unit (B, n)) -> {"compensation_rate": (B, K), "runtime_s",
+        "stress_index", "sane": (B,)}`: `compiled_draws(task)` (all draws in one batch, without
+        the grid), or `draws_from_evaluate` of the optimizer's evaluation.
       history: the run's generation records.
       x0: (n,) the initial design in unit space.
 
@@ -181,11 +208,10 @@ def reselect(
     keys = jax.random.split(
         jax.random.fold_in(jax.random.key(task.optimize.seed), RESELECT_TAG), draws
     )
-    rates, aux = [], None
-    for k in keys:
-        aux = parallel.to_host(evaluate_unit(k, jnp.asarray(batch))[1])
-        rates.append(np.asarray(aux["compensation_rate"], np.float64)[:num])
-    comp = np.mean(rates, axis=0)
+    aux = parallel.to_host(evaluate_draws(keys, jnp.asarray(batch)))
+    per_draw = np.asarray(aux["compensation_rate"], np.float64)[:num]  # (num, draws)
+    rates = list(per_draw.T)
+    comp = per_draw.mean(-1)
     objective = np.asarray(
         optimize.joint_objective(
             np.asarray(aux["runtime_s"])[:num],
@@ -455,8 +481,8 @@ def run(
         mesh=mesh,
     )
     t_opt = time.perf_counter()
-    # The optimizer's own jitted evaluation: compiled for one design by the initial evaluation,
-    # and once more here for the population's batch.
+    # The optimizer's own jitted evaluation, compiled for one design by the initial evaluation:
+    # the final metrics below (and the re-selection on several devices).
     if mesh is None:
         _, evaluate_unit = optimize.compiled(objective, task.optimize)
     else:
@@ -467,7 +493,10 @@ def run(
             f"{task.optimize.reselect_draws} fresh vision-error draws...",
             flush=True,
         )
-    chosen = reselect(task, evaluate_unit, res.history, x0)
+    # Single device: all draws in one batch, without the grid (half the rollouts); several:
+    # the already sharded evaluation, once per draw.
+    draws = compiled_draws(task) if mesh is None else draws_from_evaluate(evaluate_unit)
+    chosen = reselect(task, draws, res.history, x0)
     best_unit = res.best_unit if chosen is None else chosen["unit"]
     t_reselect = time.perf_counter()
     best = unit_to_design(jnp.asarray(best_unit)[None], task)

@@ -192,6 +192,25 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     assert rep2["final"]["design"] == rep["final"]["design"]
 
 
+def test_compensation_draws_equal_evaluate_batch_per_key(task, evaluate):
+    """The re-selection's batch of draws without the grid gives, per key, the compensation rate
+    that evaluate_batch gives for that key: the same grasps, the same reference grasp."""
+    d = _designs(task, [4.5, 0.0, 3.0, 4.0], [2.0, 20.0, 5.0, 10.0])
+    keys = jax.random.split(jax.random.key(5), 3)
+    out = jax.jit(lambda k, x: api.compensation_draws(k, x, task=task))(keys, d)
+    assert out["compensation_rate"].shape == (4, 3)
+    for i, k in enumerate(keys):
+        m = evaluate(k, d)
+        np.testing.assert_array_equal(
+            np.asarray(out["compensation_rate"][:, i]), np.asarray(m.compensation_rate)
+        )
+        np.testing.assert_array_equal(np.asarray(out["runtime_s"]), np.asarray(m.runtime_s))
+        np.testing.assert_array_equal(np.asarray(out["sane"]), np.asarray(m.sane))
+    # the draws differ and the designs differ (a test that can fail)
+    rates = np.asarray(out["compensation_rate"])
+    assert len({tuple(r) for r in rates.T}) > 1 or len(set(rates[:, 0])) > 1
+
+
 def test_reselection_drops_the_lucky_best_so_far(task):
     """The optimizer's best-so-far was lucky on its draw (true rate below the target); fresh
     draws pick the cheapest candidate whose true rate meets it, never the initial design."""
@@ -234,7 +253,7 @@ def test_reselection_drops_the_lucky_best_so_far(task):
     # label 0.1 has the best fitness (a lucky draw); 0.3 appears twice (counted once)
     history = [record(0, [0.3, 0.2, 0.3, 0.1], [0.8, 0.5, 0.8, 0.2])]
     x0 = np.zeros(2, np.float32)
-    out = workflow.reselect(t, evaluate_unit, history, x0)
+    out = workflow.reselect(t, workflow.draws_from_evaluate(evaluate_unit), history, x0)
     assert out["candidates"] == 4  # x0 and the three distinct candidates
     assert out["generation"] == 0 and out["fitness"] == pytest.approx(0.5)
     assert out["compensation_rate"] == pytest.approx(true[0.2], abs=0.005)
@@ -248,7 +267,7 @@ def test_reselection_drops_the_lucky_best_so_far(task):
     }
     assert len(set(seen_keys)) == 40 and not gen_keys & set(seen_keys)
     off = dataclasses.replace(t, optimize=dataclasses.replace(t.optimize, reselect_draws=0))
-    assert workflow.reselect(off, evaluate_unit, history, x0) is None
+    assert workflow.reselect(off, workflow.draws_from_evaluate(evaluate_unit), history, x0) is None
 
 
 def test_engine_impl_resolution_on_cpu():
