@@ -7,10 +7,10 @@ loads them instead.
 
 The entry's key covers everything the values depend on: the vision task (its repr, and the
 bytes of a mesh part's file), the source of the code that computes them (mjxgrip's vision
-package, kernels, geometry and config), the versions of mjxgrip, JAX and OpenCV, the JAX device
-(a GPU's table differs from a CPU's in the last float bits) and the CPU (the runtime model is
-timed on it). So a cached run gives what a fresh run on that machine gives, except that the
-runtime model is the first run's measurement rather than a new one.
+package, kernels, geometry, config, api and this module), the versions of mjxgrip, JAX and
+OpenCV, the JAX device (a GPU's table differs from a CPU's in the last float bits) and the CPU
+(the runtime model is timed on it). So a cached run gives what a fresh run on that machine
+gives, except that the runtime model is the first run's measurement rather than a new one.
 
 Location: `$MJXGRIP_CACHE_DIR`, else `$XDG_CACHE_HOME/mjxgrip`, else `~/.cache/mjxgrip`;
 `MJXGRIP_CACHE_DIR=off` turns the cache off. An unreadable or mismatched entry is computed
@@ -132,10 +132,11 @@ def load_vision_state(vtask: Any) -> tuple[Any, Any, dict[str, Any]] | None:
             arrays = {k: jnp.asarray(z[k]) for k in _TABLE_ARRAYS}
         table = vision.VisionTable(**arrays, **{k: stored["table"][k] for k in _TABLE_STATIC})
         model = vision.runtime_model_from_dict(stored["runtime_model"])
+        info = {"source": "cache", "path": str(path), "written": str(stored["written"])}
     except Exception as e:  # noqa: BLE001 - any unreadable entry is recomputed
         log.warning("vision cache entry %s is unusable (%s): computing it again", path, e)
         return None
-    return table, model, {"source": "cache", "path": str(path), "written": stored["written"]}
+    return table, model, info
 
 
 def save_vision_state(vtask: Any, table: Any, model: Any) -> dict[str, Any]:

@@ -459,7 +459,10 @@ def run(
     ctx = api.task_context(task)
     prep_s = time.perf_counter() - t0
     if ctx.vision_source["source"] == "cache":
-        print(f"vision table and runtime model from the cache: {ctx.vision_source['path']}")
+        print(
+            f"vision table and runtime model from the cache: {ctx.vision_source['path']}",
+            flush=True,
+        )
 
     objective = JointObjective(task)
     mesh = population_mesh(task)
