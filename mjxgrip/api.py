@@ -196,12 +196,26 @@ def _vision_key(task: TaskSpec) -> TaskSpec:
     )
 
 
+# Vision states given by the caller (a resumed run's own), used before the cache or computing.
+_PINNED: dict[TaskSpec, tuple[Any, Any, dict[str, Any]]] = {}
+
+
+def pin_vision_state(vtask: TaskSpec, state: tuple[Any, Any, dict[str, Any]]) -> None:
+    """Use `state` = (VisionTable, RuntimeModel, info) for the vision task `vtask`
+    (`_vision_key(task)`) in this process: `mjxgrip run --resume` pins the interrupted run's.
+    Call it before the task is first evaluated (its context is built once)."""
+    _PINNED[vtask] = state
+
+
 @functools.lru_cache(maxsize=4)
 def _vision_state(vtask: TaskSpec) -> tuple[Any, Any, dict[str, Any]]:
-    """(VisionTable, RuntimeModel, where they came from) of a vision task: from the on-disk
-    cache (`mjxgrip.cache`) when this machine has computed them before, else computed now."""
+    """(VisionTable, RuntimeModel, where they came from) of a vision task: pinned by the caller
+    (`pin_vision_state`), from the on-disk cache (`mjxgrip.cache`) when this machine has
+    computed them before, else computed now."""
     from mjxgrip import cache, vision
 
+    if vtask in _PINNED:
+        return _PINNED[vtask]
     t0 = time.perf_counter()
     cached = cache.load_vision_state(vtask)
     if cached is not None:

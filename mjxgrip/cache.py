@@ -113,10 +113,45 @@ def _entry(folder: Path, digest: str) -> Path:
     return folder / f"vision-{digest[:24]}.npz"
 
 
-def load_vision_state(vtask: Any) -> tuple[Any, Any, dict[str, Any]] | None:
-    """The cached (VisionTable, RuntimeModel, info) of a vision task, or None."""
+def _read(path: Path, expect: dict[str, Any]) -> tuple[Any, Any, dict[str, Any]]:
+    """(VisionTable, RuntimeModel, stored header) of an entry whose key holds `expect`."""
     from mjxgrip import vision
 
+    with np.load(path, allow_pickle=False) as z:
+        stored = json.loads(str(z["meta"]))
+        key = stored["key"]
+        if any(key.get(k) != v for k, v in expect.items()):
+            raise ValueError("its key differs from this task's")
+        arrays = {k: jnp.asarray(z[k]) for k in _TABLE_ARRAYS}
+    table = vision.VisionTable(**arrays, **{k: stored["table"][k] for k in _TABLE_STATIC})
+    return table, vision.runtime_model_from_dict(stored["runtime_model"]), stored
+
+
+def _write(path: Path, key: dict[str, Any], table: Any, model: Any) -> None:
+    """Store an entry atomically (a concurrent reader sees the old entry or the new one)."""
+    from mjxgrip import vision
+
+    stored = {
+        "key": key,
+        "written": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "table": {k: float(getattr(table, k)) for k in _TABLE_STATIC},
+        "runtime_model": vision.runtime_model_to_dict(model),
+    }
+    arrays = {k: np.asarray(getattr(table, k)) for k in _TABLE_ARRAYS}
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:
+            np.savez(f, meta=np.asarray(json.dumps(stored)), **arrays)
+        os.replace(tmp, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise
+
+
+def load_vision_state(vtask: Any) -> tuple[Any, Any, dict[str, Any]] | None:
+    """The cached (VisionTable, RuntimeModel, info) of a vision task, or None."""
     folder = cache_dir()
     if folder is None:
         return None
@@ -125,13 +160,7 @@ def load_vision_state(vtask: Any) -> tuple[Any, Any, dict[str, Any]] | None:
     if not path.exists():
         return None
     try:
-        with np.load(path, allow_pickle=False) as z:
-            stored = json.loads(str(z["meta"]))
-            if stored["key"] != meta:
-                raise ValueError("its key differs from this task's")
-            arrays = {k: jnp.asarray(z[k]) for k in _TABLE_ARRAYS}
-        table = vision.VisionTable(**arrays, **{k: stored["table"][k] for k in _TABLE_STATIC})
-        model = vision.runtime_model_from_dict(stored["runtime_model"])
+        table, model, stored = _read(path, meta)
         info = {"source": "cache", "path": str(path), "written": str(stored["written"])}
     except Exception as e:  # noqa: BLE001 - any unreadable entry is recomputed
         log.warning("vision cache entry %s is unusable (%s): computing it again", path, e)
@@ -141,31 +170,44 @@ def load_vision_state(vtask: Any) -> tuple[Any, Any, dict[str, Any]] | None:
 
 def save_vision_state(vtask: Any, table: Any, model: Any) -> dict[str, Any]:
     """Store a vision task's state; returns the info for the report (where it went)."""
-    from mjxgrip import vision
-
     info: dict[str, Any] = {"source": "computed", "path": None}
     folder = cache_dir()
     if folder is None:
         return info
     digest, meta = vision_key(vtask)
     path = _entry(folder, digest)
-    stored = {
-        "key": meta,
-        "written": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "table": {k: float(getattr(table, k)) for k in _TABLE_STATIC},
-        "runtime_model": vision.runtime_model_to_dict(model),
-    }
-    arrays = {k: np.asarray(getattr(table, k)) for k in _TABLE_ARRAYS}
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with open(tmp, "wb") as f:
-            np.savez(f, meta=np.asarray(json.dumps(stored)), **arrays)
-        os.replace(tmp, path)  # atomic: a concurrent reader sees the old entry or the new one
+        _write(path, meta, table, model)
     except OSError as e:
         log.warning("could not write the vision cache %s (%s): continuing without it", path, e)
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
         return info
     info["path"] = str(path)
     return info
+
+
+# A run folder's own copy (`mjxgrip run` writes it next to its checkpoint): `--resume` uses it
+# whatever the machine, so a resumed run continues with the interrupted run's runtime model (a
+# measurement) and table, even where the cache is off or the run moved to another host.
+RUN_FILE = "vision_state.npz"
+
+
+def _run_key(vtask: Any) -> dict[str, Any]:
+    return {"format": FORMAT, "task": repr(vtask)}
+
+
+def save_run_state(path: str | Path, vtask: Any, table: Any, model: Any) -> None:
+    """Write a run folder's copy of its vision state (raises OSError if it cannot)."""
+    _write(Path(path), {**vision_key(vtask)[1], **_run_key(vtask)}, table, model)
+
+
+def load_run_state(path: str | Path, vtask: Any) -> tuple[Any, Any, dict[str, Any]] | None:
+    """A run folder's copy for this vision task, or None (missing, or another task's: warned)."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        table, model, stored = _read(path, _run_key(vtask))
+    except Exception as e:  # noqa: BLE001
+        log.warning("the run's vision state %s is unusable (%s): computing it again", path, e)
+        return None
+    return table, model, {"source": "run folder", "path": str(path), "written": stored["written"]}

@@ -453,16 +453,36 @@ def run(
         f"{task.align.num_vision_scenes} scenes, runtime model)...",
         flush=True,
     )
+    from mjxgrip import cache
     from mjxgrip.vision import runtime_model_to_dict
 
     t0 = time.perf_counter()
+    # A resumed run continues with the interrupted run's vision state (its runtime model is a
+    # measurement: measured again it would differ, and so would the result).
+    vtask, run_state = api._vision_key(task), out / cache.RUN_FILE
+    own = cache.load_run_state(run_state, vtask) if resume else None
+    if own is not None:
+        api.pin_vision_state(vtask, own)
     ctx = api.task_context(task)
     prep_s = time.perf_counter() - t0
-    if ctx.vision_source["source"] == "cache":
+    if own is not None and ctx.vision_source is not own[2]:
         print(
-            f"vision table and runtime model from the cache: {ctx.vision_source['path']}",
+            f"warning: this process had evaluated the task before, so the resumed run uses "
+            f"that vision state, not {run_state}'s; its result may differ from the "
+            "uninterrupted run's",
             flush=True,
         )
+    if ctx.vision_source["source"] != "computed":
+        print(
+            f"vision table and runtime model from the {ctx.vision_source['source']}: "
+            f"{ctx.vision_source['path']}",
+            flush=True,
+        )
+    if own is None and jax.process_index() == 0:
+        try:
+            cache.save_run_state(run_state, vtask, ctx.table, ctx.runtime_model)
+        except OSError as e:
+            raise OSError(f"cannot write {run_state} (needed by --resume): {e}") from e
 
     objective = JointObjective(task)
     mesh = population_mesh(task)
@@ -595,10 +615,10 @@ def run(
     if budget_msg:
         lines.append(budget_msg)
     wall = time.perf_counter() - t_start
-    cached = "; vision table and runtime model from the cache"
+    src = ctx.vision_source["source"]
     lines.append(
         f"wall time {wall:.0f} s (task preparation {prep_s:.0f} s"
-        f"{cached if ctx.vision_source['source'] == 'cache' else ''})"
+        f"{'; vision table and runtime model from the ' + src if src != 'computed' else ''})"
     )
     summary = "\n".join(lines)
     report = {

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjxgrip import api, config, optimize, workflow
+from mjxgrip import api, config, optimize, vision, workflow
 
 DEG = math.pi / 180
 
@@ -144,7 +144,7 @@ def test_unit_design_roundtrip(task):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
 
 
-def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp_path):
+def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp_path, monkeypatch):
     """Flat finger + 20 deg quantization: reported as unable to compensate; CMA-ES improves it."""
     t = dataclasses.replace(
         task,
@@ -187,9 +187,20 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     assert rep["fig1"]["compensation_rate_plotted"] == pytest.approx(
         rep["final"]["metrics"]["compensation_rate"], abs=1e-6
     )
-    # resume of a finished run re-evaluates nothing and reports the same result
+    # resume of a finished run re-evaluates nothing and reports the same result, also in a new
+    # process (nothing in memory) whose own runtime measurement would give another line: it
+    # continues with the run folder's vision state
+    assert (tmp_path / "vision_state.npz").stat().st_size > 0
+    api._vision_state.cache_clear()
+    api._task_context.cache_clear()
+    api._PINNED.clear()
+    other = vision.RuntimeModel(jnp.float32(1.0), jnp.float32(1.0), "another measurement")
+    monkeypatch.setattr(api, "_runtime_model", lambda _task: other)
     rep2 = workflow.run(t, tmp_path, progress=False, resume=True)
+    assert rep2["vision_state"]["source"] == "run folder"
+    assert rep2["vision_state"]["runtime_model"] == rep["vision_state"]["runtime_model"]
     assert rep2["final"]["design"] == rep["final"]["design"]
+    assert rep2["final"]["metrics"] == rep["final"]["metrics"]
 
 
 def test_compensation_draws_equal_evaluate_batch_per_key(task, evaluate):
