@@ -13,8 +13,9 @@ OpenCV, the JAX device (a GPU's table differs from a CPU's in the last float bit
 gives, except that the runtime model is the first run's measurement rather than a new one.
 
 Location: `$MJXGRIP_CACHE_DIR`, else `$XDG_CACHE_HOME/mjxgrip`, else `~/.cache/mjxgrip`;
-`MJXGRIP_CACHE_DIR=off` turns the cache off. An unreadable or mismatched entry is computed
-again and replaced (with a warning); a cache that cannot be written is skipped with a warning.
+`MJXGRIP_CACHE_DIR=off` turns the cache off. The newest `MAX_ENTRIES` entries are kept. An
+unreadable or mismatched entry is computed again and replaced (with a warning); a cache that
+cannot be written is skipped with a warning.
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ log = logging.getLogger("mjxgrip")
 
 # bump when the stored layout changes
 FORMAT = 1
+# entries kept in the cache folder (the newest; every code change makes new ones)
+MAX_ENTRIES = 16
 _OFF = ("off", "0", "false", "no", "none")
 _TABLE_ARRAYS = ("scores", "xy", "fine_angles", "truth")
 _TABLE_STATIC = ("fine_step_rad", "range_rad", "gross_angle_rad", "gross_position_m")
@@ -181,8 +184,24 @@ def save_vision_state(vtask: Any, table: Any, model: Any) -> dict[str, Any]:
     except OSError as e:
         log.warning("could not write the vision cache %s (%s): continuing without it", path, e)
         return info
+    _prune(folder)
     info["path"] = str(path)
     return info
+
+
+def _prune(folder: Path) -> None:
+    """Delete all but the `MAX_ENTRIES` newest entries."""
+
+    def mtime(p: Path) -> float:
+        try:
+            return p.stat().st_mtime
+        except OSError:  # removed meanwhile by another process
+            return 0.0
+
+    entries = sorted(folder.glob("vision-*.npz"), key=mtime, reverse=True)
+    for old in entries[MAX_ENTRIES:]:
+        with contextlib.suppress(OSError):
+            old.unlink()
 
 
 # A run folder's own copy (`mjxgrip run` writes it next to its checkpoint): `--resume` uses it

@@ -96,3 +96,22 @@ def test_off_and_unwritable(tmp_path, monkeypatch, vtask, caplog):
     monkeypatch.delenv("MJXGRIP_CACHE_DIR")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     assert cache.cache_dir() == tmp_path / "xdg" / "mjxgrip"
+
+
+def test_only_the_newest_entries_are_kept(folder, vtask, monkeypatch):
+    import os
+
+    table, model, _ = STATE(vtask)
+    monkeypatch.setattr(cache, "MAX_ENTRIES", 2)
+    tasks = [
+        dataclasses.replace(vtask, vision=dataclasses.replace(vtask.vision, seed=s))
+        for s in (11, 12, 13)
+    ]
+    paths = []
+    for i, t in enumerate(tasks):
+        paths.append(cache.save_vision_state(t, table, model)["path"])
+        os.utime(paths[-1], (1e9 + i, 1e9 + i))  # distinct ages, oldest first
+    cache.save_vision_state(tasks[2], table, model)  # rewriting the newest prunes again
+    left = sorted(p.name for p in folder.glob("vision-*.npz"))
+    assert len(left) == 2 and os.path.basename(paths[0]) not in left
+    assert cache.load_vision_state(tasks[2]) is not None
