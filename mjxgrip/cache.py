@@ -21,6 +21,7 @@ cannot be written is skipped with a warning.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime
 import functools
 import hashlib
@@ -42,8 +43,15 @@ FORMAT = 1
 # entries kept in the cache folder (the newest; every code change makes new ones)
 MAX_ENTRIES = 16
 _OFF = ("off", "0", "false", "no", "none")
-_TABLE_ARRAYS = ("scores", "xy", "fine_angles", "truth")
-_TABLE_STATIC = ("fine_step_rad", "range_rad", "gross_angle_rad", "gross_position_m")
+
+
+def _table_fields() -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """VisionTable's (array fields, static fields)."""
+    from mjxgrip.vision import VisionTable
+
+    fields = dataclasses.fields(VisionTable)
+    static = tuple(f.name for f in fields if f.metadata.get("static"))
+    return tuple(f.name for f in fields if f.name not in static), static
 
 
 def cache_dir() -> Path | None:
@@ -120,27 +128,57 @@ def _read(path: Path, expect: dict[str, Any]) -> tuple[Any, Any, dict[str, Any]]
     """(VisionTable, RuntimeModel, stored header) of an entry whose key holds `expect`."""
     from mjxgrip import vision
 
+    names, static = _table_fields()
     with np.load(path, allow_pickle=False) as z:
         stored = json.loads(str(z["meta"]))
         key = stored["key"]
         if any(key.get(k) != v for k, v in expect.items()):
             raise ValueError("its key differs from this task's")
-        arrays = {k: jnp.asarray(z[k]) for k in _TABLE_ARRAYS}
-    table = vision.VisionTable(**arrays, **{k: stored["table"][k] for k in _TABLE_STATIC})
+        arrays = {k: jnp.asarray(z[k]) for k in names}
+    table = vision.VisionTable(**arrays, **{k: stored["table"][k] for k in static})
     return table, vision.runtime_model_from_dict(stored["runtime_model"]), stored
+
+
+def _load(path: Path, expect: dict[str, Any], source: str) -> tuple[Any, Any, dict] | None:
+    """`_read` with the report's info, or None (missing; unusable: warned, to be recomputed)."""
+    if not path.exists():
+        return None
+    try:
+        table, model, stored = _read(path, expect)
+        info = {"source": source, "path": str(path), "written": str(stored["written"])}
+    except Exception as e:  # noqa: BLE001 - any unreadable entry is recomputed
+        log.warning("vision state %s is unusable (%s): computing it again", path, e)
+        return None
+    return table, model, info
+
+
+def same_state(a: tuple[Any, Any, Any], b: tuple[Any, Any, Any]) -> bool:
+    """Whether two (VisionTable, RuntimeModel, ...) hold the same values."""
+    from mjxgrip import vision
+
+    names, static = _table_fields()
+    (ta, ma, *_), (tb, mb, *_) = a, b
+    return (
+        vision.runtime_model_to_dict(ma) == vision.runtime_model_to_dict(mb)
+        and all(getattr(ta, k) == getattr(tb, k) for k in static)
+        and all(
+            np.array_equal(np.asarray(getattr(ta, k)), np.asarray(getattr(tb, k))) for k in names
+        )
+    )
 
 
 def _write(path: Path, key: dict[str, Any], table: Any, model: Any) -> None:
     """Store an entry atomically (a concurrent reader sees the old entry or the new one)."""
     from mjxgrip import vision
 
+    names, static = _table_fields()
     stored = {
         "key": key,
         "written": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "table": {k: float(getattr(table, k)) for k in _TABLE_STATIC},
+        "table": {k: float(getattr(table, k)) for k in static},
         "runtime_model": vision.runtime_model_to_dict(model),
     }
-    arrays = {k: np.asarray(getattr(table, k)) for k in _TABLE_ARRAYS}
+    arrays = {k: np.asarray(getattr(table, k)) for k in names}
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -159,16 +197,7 @@ def load_vision_state(vtask: Any) -> tuple[Any, Any, dict[str, Any]] | None:
     if folder is None:
         return None
     digest, meta = vision_key(vtask)
-    path = _entry(folder, digest)
-    if not path.exists():
-        return None
-    try:
-        table, model, stored = _read(path, meta)
-        info = {"source": "cache", "path": str(path), "written": str(stored["written"])}
-    except Exception as e:  # noqa: BLE001 - any unreadable entry is recomputed
-        log.warning("vision cache entry %s is unusable (%s): computing it again", path, e)
-        return None
-    return table, model, info
+    return _load(_entry(folder, digest), meta, "cache")
 
 
 def save_vision_state(vtask: Any, table: Any, model: Any) -> dict[str, Any]:
@@ -221,12 +250,4 @@ def save_run_state(path: str | Path, vtask: Any, table: Any, model: Any) -> None
 
 def load_run_state(path: str | Path, vtask: Any) -> tuple[Any, Any, dict[str, Any]] | None:
     """A run folder's copy for this vision task, or None (missing, or another task's: warned)."""
-    path = Path(path)
-    if not path.exists():
-        return None
-    try:
-        table, model, stored = _read(path, _run_key(vtask))
-    except Exception as e:  # noqa: BLE001
-        log.warning("the run's vision state %s is unusable (%s): computing it again", path, e)
-        return None
-    return table, model, {"source": "run folder", "path": str(path), "written": stored["written"]}
+    return _load(Path(path), _run_key(vtask), "run folder")

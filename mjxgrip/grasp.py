@@ -424,7 +424,7 @@ def designs_per_call(num_designs: int, num_perturbations: int, max_worlds: int) 
     those calls so that the last one carries as little padding as possible."""
     if max_worlds <= 0 or num_designs * num_perturbations <= max_worlds:
         return num_designs
-    fit = max(1, min(num_designs, max_worlds // max(num_perturbations, 1)))
+    fit = max(1, max_worlds // max(num_perturbations, 1))  # < num_designs here
     calls = -(-num_designs // fit)
     return -(-num_designs // calls)
 

@@ -132,16 +132,6 @@ def num_grasps(task: TaskSpec) -> int:
 RESELECT_TAG = 0x5E1EC7
 
 
-def _same_vision_state(ctx: api.TaskContext, state: tuple[Any, Any, Any]) -> bool:
-    from mjxgrip.vision import runtime_model_to_dict
-
-    table, model, _ = state
-    return runtime_model_to_dict(ctx.runtime_model) == runtime_model_to_dict(model) and all(
-        np.array_equal(np.asarray(getattr(ctx.table, k)), np.asarray(getattr(table, k)))
-        for k in ("scores", "xy", "fine_angles", "truth")
-    )
-
-
 @functools.lru_cache(maxsize=8)
 def compiled_draws(task: TaskSpec) -> Callable[[jax.Array, jax.Array], dict[str, Any]]:
     """`api.compensation_draws` on unit-space candidates, jitted once per task:
@@ -475,7 +465,7 @@ def run(
         api.pin_vision_state(vtask, own)
     ctx = api.task_context(task)
     prep_s = time.perf_counter() - t0
-    if own is not None and ctx.vision_source is not own[2] and not _same_vision_state(ctx, own):
+    if own is not None and not cache.same_state((ctx.table, ctx.runtime_model), own):
         print(
             f"warning: this process had evaluated the task before, so the resumed run uses "
             f"that vision state, not {run_state}'s; its result may differ from the "
