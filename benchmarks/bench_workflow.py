@@ -61,10 +61,37 @@ def bench_context(size: str) -> list[dict]:
     ]
 
 
+def _watch_compiles(t0: float) -> list[dict]:
+    """Record every XLA compile of the process (seconds, and when it ended since t0) and every
+    persistent-cache hit, printed as they happen."""
+    from jax import monitoring
+
+    seen: list[dict] = []
+
+    def on_duration(event, duration, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            at = time.perf_counter() - t0
+            seen.append({"compile_s": duration, "at_s": at})
+            if duration >= 0.5:
+                print(f"  [compile {duration:.1f} s, done at {at:.1f} s]", flush=True)
+
+    def on_event(event, **_):
+        if event == "/jax/compilation_cache/cache_hits":
+            seen.append({"cache_hit": True, "at_s": time.perf_counter() - t0})
+
+    monitoring.register_event_duration_secs_listener(on_duration)
+    monitoring.register_event_listener(on_event)
+    return seen
+
+
 def bench_workflow(size: str) -> list[dict]:
     # the task preparation's parts (vision table, runtime model) are logged at INFO
     logging.basicConfig(format="%(name)s: %(message)s")
     logging.getLogger("mjxgrip").setLevel(logging.INFO)
+    from mjxgrip.cache import enable_compilation_cache
+
+    # as `mjxgrip run` does; off unless MJXGRIP_CACHE_DIR names a folder (benchmarks/run.py)
+    xla_cache = enable_compilation_cache()
     task = _task(size)
     full_gens = task.optimize.num_generations
     gens = int(
@@ -74,6 +101,7 @@ def bench_workflow(size: str) -> list[dict]:
         task, optimize=dataclasses.replace(task.optimize, num_generations=gens)
     )
     t0 = time.perf_counter()
+    compiles = _watch_compiles(t0)
     last = [t0]
 
     def on_generation(gen, rec):
@@ -138,6 +166,12 @@ def bench_workflow(size: str) -> list[dict]:
             final_compensation_grasps=rep["final"]["compensation_grasps_pooled"],
             final_theta_step_deg=rep["final"]["design"]["theta_step_deg"],
             decision=rep["decision"],
+            vision_state=rep["vision_state"]["source"],
+            runtime_model=rep["vision_state"]["runtime_model"],
+            xla_cache=str(xla_cache) if xla_cache else None,
+            compile_s_total=sum(c.get("compile_s", 0.0) for c in compiles),
+            compiles=[c for c in compiles if c.get("compile_s", 1.0) >= 0.5],
+            xla_cache_hits=sum(1 for c in compiles if c.get("cache_hit")),
         )
     ]
 

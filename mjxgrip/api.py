@@ -29,6 +29,7 @@ import json
 import logging
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -226,22 +227,42 @@ def _vision_state(vtask: TaskSpec) -> tuple[Any, Any, dict[str, Any]]:
             time.perf_counter() - t0,
         )
         return cached
-    table = vision.build_vision_table(
-        jax.random.key(vtask.vision.seed),
-        vtask,
-        num_scenes=vtask.align.num_vision_scenes,
-        max_step_deg=vtask.optimize.max_theta_step_deg,
-    )
-    jax.block_until_ready(table.scores)
-    t1 = time.perf_counter()
-    model = _runtime_model(vtask)
-    t2 = time.perf_counter()
+    # On an accelerator the runtime model (an OpenCV timing on one CPU core, and its templates'
+    # compiles) runs in a thread beside the table (device work and compiles on the other
+    # cores). On a CPU-only host the table's XLA work takes every core, so they run one after
+    # the other: a timing beside it would measure the contention.
+    beside = jax.default_backend() != "cpu"
+    seconds = {}
+
+    def timed(name, fn):
+        t = time.perf_counter()
+        out = fn()
+        seconds[name] = time.perf_counter() - t
+        return out
+
+    def table_fn():
+        table = vision.build_vision_table(
+            jax.random.key(vtask.vision.seed),
+            vtask,
+            num_scenes=vtask.align.num_vision_scenes,
+            max_step_deg=vtask.optimize.max_theta_step_deg,
+        )
+        return jax.block_until_ready(table)
+
+    with ThreadPoolExecutor(1, thread_name_prefix="mjxgrip-runtime") as pool:
+        model_future = (
+            pool.submit(timed, "model", lambda: _runtime_model(vtask)) if beside else None
+        )
+        table = timed("table", table_fn)
+        model = model_future.result() if beside else timed("model", lambda: _runtime_model(vtask))
     log.info(
-        "vision table (%d scenes x %d angles) %.1f s, runtime model %.1f s",
+        "vision table (%d scenes x %d angles) %.1f s, runtime model %.1f s (%s); %.1f s in all",
         table.scores.shape[0],
         table.scores.shape[1],
-        t1 - t0,
-        t2 - t1,
+        seconds["table"],
+        seconds["model"],
+        "beside the table" if beside else "after the table",
+        time.perf_counter() - t0,
     )
     return table, model, cache.save_vision_state(vtask, table, model)
 

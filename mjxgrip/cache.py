@@ -16,6 +16,9 @@ Location: `$MJXGRIP_CACHE_DIR`, else `$XDG_CACHE_HOME/mjxgrip`, else `~/.cache/m
 `MJXGRIP_CACHE_DIR=off` turns the cache off. The newest `MAX_ENTRIES` entries are kept. An
 unreadable or mismatched entry is computed again and replaced (with a warning); a cache that
 cannot be written is skipped with a warning.
+
+`enable_compilation_cache` points JAX's persistent compilation cache at a folder beside them
+(`xla/`), so that a repeated run does not compile its XLA programs again either.
 """
 
 from __future__ import annotations
@@ -231,6 +234,55 @@ def _prune(folder: Path) -> None:
     for old in entries[MAX_ENTRIES:]:
         with contextlib.suppress(OSError):
             old.unlink()
+
+
+# JAX's persistent compilation cache: a later run of a task loads its compiled executables
+# (the generation step, the evaluations) instead of compiling them again. Kept under this size
+# (the least recently written files go first).
+XLA_SUBDIR = "xla"
+XLA_MAX_BYTES = 4 << 30
+
+
+def enable_compilation_cache() -> Path | None:
+    """Use JAX's persistent compilation cache in `cache_dir()/xla` for this process.
+
+    For entry points that own the process (`mjxgrip run`, the benchmarks); call it before the
+    first compile (JAX decides once per process whether the cache is on). A folder the user
+    configured (`jax_compilation_cache_dir`, `JAX_COMPILATION_CACHE_DIR`) is kept. Returns the
+    folder in use, or None (`MJXGRIP_CACHE_DIR=off`, or it cannot be created: warned).
+    """
+    own = jax.config.jax_compilation_cache_dir
+    if own:
+        return Path(own)
+    folder = cache_dir()
+    if folder is None:
+        return None
+    path = folder / XLA_SUBDIR
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        log.warning("could not create the compilation cache %s (%s): compiling afresh", path, e)
+        return None
+    _prune_bytes(path, XLA_MAX_BYTES)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    return path
+
+
+def _prune_bytes(folder: Path, limit: int) -> None:
+    """Delete the oldest files of `folder` until the rest take at most `limit` bytes."""
+    files = []
+    for f in folder.iterdir():
+        with contextlib.suppress(OSError):
+            st = f.stat()
+            if f.is_file():
+                files.append((st.st_mtime, st.st_size, f))
+    total = sum(size for _, size, _ in files)
+    for _, size, f in sorted(files, key=lambda x: x[0]):
+        if total <= limit:
+            break
+        with contextlib.suppress(OSError):
+            f.unlink()
+            total -= size
 
 
 # A run folder's own copy (`mjxgrip run` writes it next to its checkpoint): `--resume` uses it

@@ -92,10 +92,13 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_run(args) -> int:
+    from mjxgrip.cache import enable_compilation_cache
     from mjxgrip.parallel import initialize_distributed
     from mjxgrip.workflow import run
 
     task = _task(args)
+    # a repeated run loads its compiled XLA programs (before the first compile of the process)
+    enable_compilation_cache()
     initialize_distributed(task.parallel)  # several processes (SLURM, Open MPI); else a no-op
     res = run(
         task,

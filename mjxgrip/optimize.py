@@ -53,11 +53,13 @@ import dataclasses
 import functools
 import io
 import json
+import logging
 import math
 import os
 import tempfile
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -66,6 +68,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxgrip.config import ConfigError, OptimizeSpec, TaskSpec, task_to_dict
+
+log = logging.getLogger("mjxgrip")
 
 __all__ = [
     "Objective",
@@ -833,6 +837,15 @@ def _plot_pareto(points: dict[str, np.ndarray]) -> bytes:
     return _png_bytes(fig)
 
 
+def _compile_ahead(pool: ThreadPoolExecutor, fn: Any, args: tuple) -> Future | None:
+    """Trace `fn(*args)` here and compile it on `pool` (its compiled code is then what a call of
+    `fn` with such arguments runs); a future, or None where `fn` is no jitted function."""
+    lower = getattr(fn, "lower", None)
+    if lower is None:
+        return None
+    return pool.submit(lower(*args).compile)
+
+
 @functools.lru_cache(maxsize=16)
 def compiled(evaluate: Objective, spec: OptimizeSpec):
     """(generation step, single evaluation), jitted once per (objective, spec): repeated or
@@ -857,6 +870,7 @@ def run_workflow(
     optimize_if_compensates: bool = False,
     on_generation: Callable[[int, GenerationRecord], None] | None = None,
     mesh: Any = None,
+    compile_during: Sequence[Callable[[], Any]] = (),
 ) -> WorkflowResult:
     """Evaluate the initial design, optimize with CMA-ES (checkpoint each generation), report.
 
@@ -883,6 +897,12 @@ def run_workflow(
         population over (`parallel.sharded_generation_step`), also across processes: every
         process then runs this function (SPMD), process 0 writes the checkpoint and the files,
         and every process resumes from the same checkpoint. None = one device.
+      compile_during: callables run in a background thread while the generations run (the
+        caller's compiles of what comes after them, e.g. `jitted.lower(...).compile()`); an
+        exception there is logged, not raised (the later call compiles again and raises).
+
+    The initial evaluation and the generation step are traced here, one after the other, and
+    compiled side by side in two threads (one XLA compile keeps about one core busy).
 
     Returns:
       `WorkflowResult`.
@@ -935,40 +955,58 @@ def run_workflow(
         state, history, _ = load(ckpt, state_template=state_shape, record_template=record_shape)
         resumed_from = int(host(state.generation))
 
-    # Initial design, with generation 0's evaluation key (common random numbers with it).
-    init_fit, init_aux = evaluate_once(generation_keys(key, 0)[1], jnp.asarray(x0)[None, :])
-    init_aux = _aux_dict(host(init_aux))
-    initial = {
-        "fitness": float(np.asarray(init_fit)[0]),
-        "aux": {k: v[0] for k, v in init_aux.items()},
-    }
-    can_compensate = None
-    if "compensation_rate" in init_aux:
-        can_compensate = bool(init_aux["compensation_rate"][0] >= target)
-
-    skip = can_compensate is True and not optimize_if_compensates
     start = int(host(state.generation))
-    stop = start if skip else max(start, spec.num_generations)
-    timing = []
-    bar = tqdm(
-        total=stop, initial=start, desc="CMA-ES", unit="gen", disable=not (progress and primary)
-    )
-    with bar:
-        for gen in range(start, stop):
-            t0 = time.perf_counter()
-            state, record = step(key, state)
-            record = host(record)
-            timing.append(time.perf_counter() - t0)
-            history.append(record)
-            last = gen + 1 == stop
-            if spec.checkpoint_every and ((gen + 1) % spec.checkpoint_every == 0 or last):
-                save(ckpt, state, history, meta=meta)
-            bar.set_postfix(
-                best=f"{float(record.best_fitness):.4g}", sigma=f"{float(record.sigma):.3g}"
-            )
-            bar.update(1)
-            if on_generation is not None:
-                on_generation(gen, record)
+    # Initial design, with generation 0's evaluation key (common random numbers with it).
+    init_args = (generation_keys(key, 0)[1], jnp.asarray(x0)[None, :])
+    pool = ThreadPoolExecutor(2, thread_name_prefix="mjxgrip-compile")
+    init_ready = _compile_ahead(pool, evaluate_once, init_args)
+    step_ready = _compile_ahead(pool, step, (key, state)) if start < spec.num_generations else None
+    try:
+        if init_ready is not None:
+            init_ready.result()
+        init_fit, init_aux = evaluate_once(*init_args)
+        init_aux = _aux_dict(host(init_aux))
+        initial = {
+            "fitness": float(np.asarray(init_fit)[0]),
+            "aux": {k: v[0] for k, v in init_aux.items()},
+        }
+        can_compensate = None
+        if "compensation_rate" in init_aux:
+            can_compensate = bool(init_aux["compensation_rate"][0] >= target)
+
+        skip = can_compensate is True and not optimize_if_compensates
+        stop = start if skip else max(start, spec.num_generations)
+        during = []
+        if stop > start:
+            if step_ready is not None:
+                step_ready.result()
+            during = [pool.submit(fn) for fn in compile_during]
+        bar = tqdm(
+            total=stop, initial=start, desc="CMA-ES", unit="gen", disable=not (progress and primary)
+        )
+        timing = []
+        with bar:
+            for gen in range(start, stop):
+                t0 = time.perf_counter()
+                state, record = step(key, state)
+                record = host(record)
+                timing.append(time.perf_counter() - t0)
+                history.append(record)
+                last = gen + 1 == stop
+                if spec.checkpoint_every and ((gen + 1) % spec.checkpoint_every == 0 or last):
+                    save(ckpt, state, history, meta=meta)
+                bar.set_postfix(
+                    best=f"{float(record.best_fitness):.4g}", sigma=f"{float(record.sigma):.3g}"
+                )
+                bar.update(1)
+                if on_generation is not None:
+                    on_generation(gen, record)
+        for f in during:
+            if (err := f.exception()) is not None:
+                log.warning("compiling ahead failed (%s); compiling again where it is used", err)
+    finally:
+        # an unused compile (the initial design compensated) finishes in the background
+        pool.shutdown(wait=False, cancel_futures=True)
 
     state = host(state)
     pareto, points = _pareto_entries(history, target)

@@ -141,6 +141,15 @@ def compiled_draws(task: TaskSpec) -> Callable[[jax.Array, jax.Array], dict[str,
     )
 
 
+def compile_draws(task: TaskSpec) -> None:
+    """Compile `compiled_draws(task)` for the re-selection's shapes (`reselect`'s keys and its
+    population batch), so that its call runs without compiling: the workflow does this in the
+    background while the generations run."""
+    keys = jax.random.split(jax.random.key(0), task.optimize.reselect_draws)
+    unit = jnp.zeros((population(task), len(_space(task))), jnp.float32)
+    compiled_draws(task).lower(keys, unit).compile()
+
+
 def draws_from_evaluate(
     evaluate_unit: Callable[[jax.Array, jax.Array], Any],
 ) -> Callable[[jax.Array, jax.Array], dict[str, Any]]:
@@ -502,6 +511,10 @@ def run(
         optimize_if_compensates=optimize_always,
         on_generation=on_generation,
         mesh=mesh,
+        # the re-selection's batch compiles while the generations run
+        compile_during=[functools.partial(compile_draws, task)]
+        if mesh is None and task.optimize.reselect_draws
+        else [],
     )
     t_opt = time.perf_counter()
     # The optimizer's own jitted evaluation, compiled for one design by the initial evaluation:

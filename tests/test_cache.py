@@ -115,3 +115,31 @@ def test_only_the_newest_entries_are_kept(folder, vtask, monkeypatch):
     left = sorted(p.name for p in folder.glob("vision-*.npz"))
     assert len(left) == 2 and os.path.basename(paths[0]) not in left
     assert cache.load_vision_state(tasks[2]) is not None
+
+
+def test_compilation_cache_folder_and_its_size(tmp_path, monkeypatch):
+    """`enable_compilation_cache`: off with the cache, else `<cache>/xla` trimmed to its size
+    limit (oldest files first); a folder the user set is kept."""
+    import os
+
+    import jax
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        monkeypatch.setenv("MJXGRIP_CACHE_DIR", "off")
+        assert cache.enable_compilation_cache() is None
+        assert jax.config.jax_compilation_cache_dir == before
+        monkeypatch.setenv("MJXGRIP_CACHE_DIR", str(tmp_path / "c"))
+        xla = tmp_path / "c" / cache.XLA_SUBDIR
+        xla.mkdir(parents=True)
+        for i in range(3):
+            (xla / f"entry{i}").write_bytes(b"x" * 100)
+            os.utime(xla / f"entry{i}", (1e9 + i, 1e9 + i))  # entry0 is the oldest
+        monkeypatch.setattr(cache, "XLA_MAX_BYTES", 250)
+        assert cache.enable_compilation_cache() == xla
+        assert jax.config.jax_compilation_cache_dir == str(xla)
+        assert sorted(p.name for p in xla.iterdir()) == ["entry1", "entry2"]
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path / "mine"))
+        assert cache.enable_compilation_cache() == tmp_path / "mine"
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import os
+import threading
 from pathlib import Path
 
 import cma
@@ -14,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from cma.transformations import BoxConstraintsLinQuadTransformation
+from jax import monitoring
 
 from mjxgrip import optimize as mo
 from mjxgrip.config import AlignSpec, ConfigError, OptimizeSpec, TaskSpec
@@ -466,6 +469,48 @@ def test_workflow_stops_when_the_initial_design_compensates(tmp_path):
     assert res.can_compensate is True and res.history == []
     assert res.initial["aux"]["compensation_rate"] >= 0.95
     assert json.loads((tmp_path / "optimization.json").read_text())["optimized"] is False
+
+
+def test_workflow_compiles_ahead_once_each(tmp_path, caplog):
+    """The initial evaluation and the generation step are compiled ahead, side by side, and the
+    calls run that compiled code (no second compile); `compile_during` runs beside the
+    generations, and its failure is a warning, not an error."""
+    ran = []
+
+    def during():
+        ran.append(threading.current_thread().name)
+
+    def broken():
+        raise RuntimeError("no compiler today")
+
+    compiles = []
+
+    def on_compile(event, duration, fun_name="", **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append((fun_name, threading.current_thread().name))
+
+    objective = functools.partial(_design_problem)  # a new objective: nothing compiled yet
+    monitoring.register_event_duration_secs_listener(on_compile)
+    try:
+        with caplog.at_level(logging.WARNING):
+            res = mo.run_workflow(
+                _task(num_generations=2),
+                tmp_path,
+                evaluate=objective,
+                x0=X0_3,
+                progress=False,
+                compile_during=[during, broken],
+            )
+    finally:
+        monitoring.unregister_event_duration_listener(on_compile)
+    assert len(res.history) == 2
+    for name in ("jit(generation_step)", "jit(call_objective)"):
+        threads = [t for f, t in compiles if f == name]  # one compile, in the pool
+        assert len(threads) == 1 and threads[0].startswith("mjxgrip-compile"), compiles
+    assert ran and ran[0].startswith("mjxgrip-compile")
+    assert any(
+        "compiling ahead failed (no compiler today)" in r.getMessage() for r in caplog.records
+    )
 
 
 def _bowl(key, unit):
