@@ -154,10 +154,19 @@ def engine_label(task: TaskSpec) -> str:
     return f"mjx-{resolve_impl(task)}" if resolve_engine(task) == "mjx" else "c-mujoco"
 
 
-def _runtime_model(task: TaskSpec):
+def _runtime_model(task: TaskSpec, *, bank=None, images=None):
     """Predicted matcher runtime per pick: from the task's coefficients if set, else measured now
     with `vision.runtime_backend` (OpenCV one image at a time on one CPU core, or the JAX matcher
-    batched on the current device) at a few template counts."""
+    batched on the current device) at a few template counts.
+
+    Args:
+      task: the task.
+      bank: a template bank on a finer angle grid (the vision table's): the timed banks are
+        taken from it where their angles are on its grid (`vision.bank_for_step`), instead of
+        rendered and compiled for each count.
+      images: (S, H, W) scenes (the vision table's): the first `vision.runtime_images` are
+        timed; None, or fewer: rendered here.
+    """
     from mjxgrip import vision
 
     spec = task.vision
@@ -172,14 +181,17 @@ def _runtime_model(task: TaskSpec):
 
     # Four template counts; `measure_runtime` fits the line (non-negative intercept and slope).
     be = spec.runtime_backend
-    images, _ = vision.render_scene_set(jax.random.key(spec.seed + 1), task, spec.runtime_images)
+    n = spec.runtime_images
+    if images is None or images.shape[0] < n:
+        images, _ = vision.render_scene_set(jax.random.key(spec.seed + 1), task, n)
     rt = measure_runtime(
         task,
         (20.0, 10.0, 5.0, 2.5),
-        np.asarray(images),
+        np.asarray(images[:n]),
         backends=(be,),
         repeats=3,
         num_threads=1,  # OpenCV: one image after another on one core (unused by JAX)
+        banks=None if bank is None else functools.partial(vision.bank_for_step, bank),
     )
     fit = vision.runtime_model_from_dict(rt[f"{be}_model"])
     where = "1 CPU core" if be == "opencv" else rt["device"]
@@ -227,11 +239,6 @@ def _vision_state(vtask: TaskSpec) -> tuple[Any, Any, dict[str, Any]]:
             time.perf_counter() - t0,
         )
         return cached
-    # On an accelerator the runtime model (an OpenCV timing on one CPU core, and its templates'
-    # compiles) runs in a thread beside the table (device work and compiles on the other
-    # cores). On a CPU-only host the table's XLA work takes every core, so they run one after
-    # the other: a timing beside it would measure the contention.
-    beside = jax.default_backend() != "cpu"
     seconds = {}
 
     def timed(name, fn):
@@ -240,28 +247,43 @@ def _vision_state(vtask: TaskSpec) -> tuple[Any, Any, dict[str, Any]]:
         seconds[name] = time.perf_counter() - t
         return out
 
-    def table_fn():
-        table = vision.build_vision_table(
+    # The table's templates and scenes (rendered side by side), then its scores. The runtime
+    # model times banks taken from the table's templates, on its first scenes. On an
+    # accelerator it runs in a thread beside the scoring (an OpenCV timing on one CPU core,
+    # the scoring on the device); on a CPU-only host the scoring's XLA work takes every core,
+    # so they run one after the other: a timing beside it would measure the contention.
+    grid, bank, images, truth = timed(
+        "inputs",
+        lambda: vision.table_inputs(
             jax.random.key(vtask.vision.seed),
             vtask,
             num_scenes=vtask.align.num_vision_scenes,
             max_step_deg=vtask.optimize.max_theta_step_deg,
-        )
-        return jax.block_until_ready(table)
+        ),
+    )
+    beside = jax.default_backend() != "cpu"
+
+    def model_fn():
+        return _runtime_model(vtask, bank=bank, images=images)
 
     with ThreadPoolExecutor(1, thread_name_prefix="mjxgrip-runtime") as pool:
-        model_future = (
-            pool.submit(timed, "model", lambda: _runtime_model(vtask)) if beside else None
+        model_future = pool.submit(timed, "model", model_fn) if beside else None
+        table = timed(
+            "scores",
+            lambda: jax.block_until_ready(
+                vision.table_from_inputs(vtask, grid, bank, images, truth)
+            ),
         )
-        table = timed("table", table_fn)
-        model = model_future.result() if beside else timed("model", lambda: _runtime_model(vtask))
+        model = model_future.result() if beside else timed("model", model_fn)
     log.info(
-        "vision table (%d scenes x %d angles) %.1f s, runtime model %.1f s (%s); %.1f s in all",
+        "vision table (%d scenes x %d angles): templates and scenes %.1f s, scores %.1f s; "
+        "runtime model %.1f s (%s); %.1f s in all",
         table.scores.shape[0],
         table.scores.shape[1],
-        seconds["table"],
+        seconds["inputs"],
+        seconds["scores"],
         seconds["model"],
-        "beside the table" if beside else "after the table",
+        "beside the scores" if beside else "after them",
         time.perf_counter() - t0,
     )
     return table, model, cache.save_vision_state(vtask, table, model)

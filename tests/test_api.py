@@ -195,7 +195,7 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     api._task_context.cache_clear()
     api._PINNED.clear()
     other = vision.RuntimeModel(jnp.float32(1.0), jnp.float32(1.0), "another measurement")
-    monkeypatch.setattr(api, "_runtime_model", lambda _task: other)
+    monkeypatch.setattr(api, "_runtime_model", lambda _task, **_: other)
     rep2 = workflow.run(t, tmp_path, progress=False, resume=True)
     assert rep2["vision_state"]["source"] == "run folder"
     assert rep2["vision_state"]["runtime_model"] == rep["vision_state"]["runtime_model"]

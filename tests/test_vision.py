@@ -7,6 +7,7 @@ the benchmark uses 640 x 480. Compiled matchers are shared through module-scoped
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -20,6 +21,7 @@ from mjxgrip.kernels.ncc import ncc_direct, ncc_fft
 
 from mjxgrip.config import ConfigError, TaskSpec, VisionSpec, load_task
 from mjxgrip.vision import (
+    bank_for_step,
     build_template_bank,
     build_vision_table,
     calibrate_cli,
@@ -44,11 +46,14 @@ from mjxgrip.vision import (
     render_checkerboard,
     render_scene_set,
     render_scenes,
+    table_from_inputs,
+    table_inputs,
     table_to_pixel,
     template_angles,
 )
 from mjxgrip.vision.camera import _matrices_from_spec
 from mjxgrip.vision.match import crop_search
+from mjxgrip.vision.report import measure_runtime
 
 NUM_SCENES = 200
 STEPS_DEG = (2.0, 5.0, 10.0)
@@ -392,8 +397,53 @@ def test_match_rejects_wrong_dtype_under_jit(banks):
 
 
 @pytest.fixture(scope="module")
-def table():
-    return build_vision_table(KEY, TASK, num_scenes=NUM_SCENES)
+def table_parts():
+    return table_inputs(KEY, TASK, num_scenes=NUM_SCENES)
+
+
+@pytest.fixture(scope="module")
+def table(table_parts):
+    return table_from_inputs(TASK, *table_parts)
+
+
+def test_vision_table_is_scored_from_its_inputs(table_parts, table, scenes):
+    """`build_vision_table` is `table_from_inputs` of `table_inputs`: the scenes rendered beside
+    the templates are the scene set's, and the table is the same."""
+    grid, bank, images, truth = table_parts
+    np.testing.assert_array_equal(np.asarray(images), np.asarray(scenes[0]))
+    np.testing.assert_array_equal(np.asarray(bank.angles), np.asarray(table.fine_angles))
+    small = build_vision_table(KEY, TASK, num_scenes=8)  # its own batch: float32 rounding
+    np.testing.assert_allclose(np.asarray(small.scores), np.asarray(table.scores[:8]), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(small.xy), np.asarray(table.xy[:8]), atol=1e-6)
+    assert small.fine_step_rad == table.fine_step_rad and small.range_rad == table.range_rad
+
+
+def test_banks_taken_from_the_table_templates(table_parts, banks, scenes, exhaustive):
+    """A step's bank taken from the table's finer templates is the bank rendered for it: the
+    same templates, the same detections, the same OpenCV timing set-up; a step whose angles are
+    off the grid gives None (it is rendered)."""
+    _, fine, _, _ = table_parts
+    images = scenes[0][:20]
+    for s in STEPS_DEG:
+        sub, ref = bank_for_step(fine, math.radians(s)), banks[s]
+        assert sub.num_templates == ref.num_templates and sub.step_rad == ref.step_rad
+        np.testing.assert_allclose(np.asarray(sub.angles), np.asarray(ref.angles), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(sub.templates), np.asarray(ref.templates), atol=1e-5)
+        assert sub.masks.shape == ref.masks.shape
+        a, b = exhaustive(sub, images), exhaustive(ref, images)
+        np.testing.assert_allclose(np.asarray(a.pose), np.asarray(b.pose), atol=1e-5)
+    assert bank_for_step(fine, math.radians(1.5)) is None  # 1.5 deg is off the 1 deg grid
+    timed = measure_runtime(
+        TASK,
+        STEPS_DEG,
+        np.asarray(images[:2]),
+        backends=("opencv",),
+        repeats=1,
+        num_threads=1,
+        banks=functools.partial(bank_for_step, fine),
+    )
+    assert timed["num_templates"] == [banks[s].num_templates for s in STEPS_DEG]
+    assert all(t > 0 for t in timed["opencv_s"])
 
 
 def test_vision_table_matches_direct_matcher(scenes, detections, table):

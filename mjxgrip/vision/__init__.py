@@ -41,6 +41,8 @@ from mjxgrip.vision.errors import (
     render_scene_set,
     runtime_model_from_dict,
     runtime_model_to_dict,
+    table_from_inputs,
+    table_inputs,
 )
 from mjxgrip.vision.match import (
     Detection,
@@ -66,9 +68,11 @@ from mjxgrip.vision.report import (
 from mjxgrip.vision.templates import (
     MatchLayout,
     TemplateBank,
+    bank_for_step,
     build_template_bank,
     match_layout,
     num_templates_for_step,
+    take_templates,
     template_angles,
 )
 
@@ -101,6 +105,10 @@ __all__ = [
     "RuntimeModel",
     "VisionTable",
     "build_vision_table",
+    "table_inputs",
+    "table_from_inputs",
+    "take_templates",
+    "bank_for_step",
     "error_model",
     "error_stats",
     "errors_for_step",

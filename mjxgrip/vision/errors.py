@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +28,7 @@ from mjxgrip.vision.match import (
 from mjxgrip.vision.render import render_scenes
 from mjxgrip.vision.templates import (
     _COUNT_TOL,
+    TemplateBank,
     build_template_bank,
     is_periodic,
     num_templates_for_step,
@@ -37,6 +39,8 @@ __all__ = [
     "error_stats",
     "VisionTable",
     "build_vision_table",
+    "table_inputs",
+    "table_from_inputs",
     "table_peaks",
     "errors_for_step",
     "RuntimeModel",
@@ -171,30 +175,30 @@ def table_peaks(bank, images: jax.Array, *, batch_size: int = 16) -> tuple[jax.A
     return _chunked(lambda x: angle_peaks(bank, x), images, batch_size)
 
 
-def build_vision_table(
+def table_inputs(
     key: jax.Array, task: TaskSpec, *, num_scenes: int, max_step_deg: float | None = None
-) -> VisionTable:
-    """Render scenes once and match them against templates on the fine angle grid.
-
-    The grid has spacing `vision.table_step_deg` (adjusted to divide 360 for a periodic range)
-    and, for a partial range, extends half of `max_step_deg` (default: the largest of
-    `vision.error_steps_deg` and `vision.theta_step_deg`) beyond it, so that every template
-    angle of a step up to max_step_deg has a fine entry. Host-level (renders, compiles).
-
-    Args:
-      key: PRNG key for the scenes.
-      task: the task.
-      num_scenes: number of scenes S.
-      max_step_deg: the largest rotation step the table must serve.
-    """
+) -> tuple[np.ndarray, TemplateBank, jax.Array, jax.Array]:
+    """What the vision table is scored from: (fine angle grid (F,) float64, its template bank,
+    scenes (S, H, W), their true poses (S, 3)). The bank renders in a thread beside the scenes,
+    so that their compiles and device work overlap. Host-level. Arguments as
+    `build_vision_table`."""
     spec = task.vision
     if max_step_deg is None:
         max_step_deg = max((*spec.error_steps_deg, spec.theta_step_deg))
     range_rad = math.radians(spec.theta_range_deg)
     grid = _fine_grid(math.radians(spec.table_step_deg), range_rad, math.radians(max_step_deg))
+    with ThreadPoolExecutor(1, thread_name_prefix="mjxgrip-templates") as pool:
+        bank = pool.submit(build_template_bank, task, angles=grid)
+        images, truth = render_scene_set(key, task, num_scenes)
+        return grid, bank.result(), images, truth
+
+
+def table_from_inputs(
+    task: TaskSpec, grid: np.ndarray, bank: TemplateBank, images: jax.Array, truth: jax.Array
+) -> VisionTable:
+    """Score `table_inputs`' scenes against its bank: the `VisionTable` (host-level)."""
+    spec = task.vision
     fine_step = float(grid[1] - grid[0]) if len(grid) > 1 else 2 * math.pi
-    bank = build_template_bank(task, angles=grid)
-    images, truth = render_scene_set(key, task, num_scenes)
     peak_fn = jax.jit(lambda b, x: table_peaks(b, x, batch_size=spec.batch_size))
     scores, xy = peak_fn(bank, images)
     return VisionTable(
@@ -203,10 +207,31 @@ def build_vision_table(
         fine_angles=jnp.asarray(grid, jnp.float32),
         truth=truth,
         fine_step_rad=fine_step,
-        range_rad=range_rad,
+        range_rad=math.radians(spec.theta_range_deg),
         gross_angle_rad=math.radians(spec.gross_angle_deg),
         gross_position_m=spec.gross_position_mm * 1e-3,
     )
+
+
+def build_vision_table(
+    key: jax.Array, task: TaskSpec, *, num_scenes: int, max_step_deg: float | None = None
+) -> VisionTable:
+    """Render scenes once and match them against templates on the fine angle grid.
+
+    The grid has spacing `vision.table_step_deg` (adjusted to divide 360 for a periodic range)
+    and, for a partial range, extends half of `max_step_deg` (default: the largest of
+    `vision.error_steps_deg` and `vision.theta_step_deg`) beyond it, so that every template
+    angle of a step up to max_step_deg has a fine entry. Host-level (renders, compiles):
+    `table_from_inputs(task, *table_inputs(...))`.
+
+    Args:
+      key: PRNG key for the scenes.
+      task: the task.
+      num_scenes: number of scenes S.
+      max_step_deg: the largest rotation step the table must serve.
+    """
+    inputs = table_inputs(key, task, num_scenes=num_scenes, max_step_deg=max_step_deg)
+    return table_from_inputs(task, *inputs)
 
 
 def _template_selection(table: VisionTable, step: jax.Array):

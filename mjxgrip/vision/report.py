@@ -99,6 +99,7 @@ def measure_runtime(
     repeats: int = 3,
     num_threads: int | None = None,
     progress: bool = False,
+    banks=None,
 ) -> dict:
     """Seconds per image of the matcher for each rotation step (JAX on the default device,
     OpenCV on all CPU cores), and a fitted `RuntimeModel` per backend.
@@ -111,6 +112,8 @@ def measure_runtime(
       method: "task" (pyramid if vision.pyramid_levels > 0), "exhaustive" or "pyramid".
       repeats: timed repetitions (median; the first call, the compile, is excluded).
       num_threads: OpenCV worker threads (default: all cores).
+      banks: `theta_step_rad -> TemplateBank | None`, the bank to time for a step (e.g.
+        `functools.partial(bank_for_step, fine_bank)`); None, or where it gives None: rendered.
 
     Returns:
       {"steps_deg", "num_templates", "<backend>_s": [...], "<backend>_model": dict,
@@ -141,7 +144,9 @@ def measure_runtime(
 
         it = tqdm(it, desc="runtime", unit="step")
     for step_deg in it:
-        bank = build_template_bank(task, theta_step_rad=math.radians(step_deg))
+        bank = banks(math.radians(step_deg)) if banks is not None else None
+        if bank is None:
+            bank = build_template_bank(task, theta_step_rad=math.radians(step_deg))
         out["steps_deg"].append(float(step_deg))
         out["num_templates"].append(int(bank.num_templates))
         if "jax" in backends:

@@ -42,6 +42,8 @@ __all__ = [
     "num_templates_for_step",
     "is_periodic",
     "build_template_bank",
+    "take_templates",
+    "bank_for_step",
 ]
 
 _TWO_PI = 2.0 * math.pi
@@ -346,3 +348,55 @@ def build_template_bank(
 def light_position(task: TaskSpec) -> np.ndarray:
     """The point light's position (3,) in metres (host-side)."""
     return _light_position(task.vision)
+
+
+def take_templates(bank: TemplateBank, index, *, step_rad: float) -> TemplateBank:
+    """The templates `index` (M,) of `bank` as the bank of rotation step `step_rad` (host-level).
+
+    What `build_template_bank` gives for those angles, without rendering or compiling: every
+    template is rendered on its own, so a subset of a bank is the bank of the subset's angles.
+    A shared mask stays shared.
+    """
+    idx = np.asarray(index, np.int32)
+    n = bank.num_templates
+
+    def take(x):  # per-template arrays; a shared mask (1 of n > 1) is kept
+        return x if x is None or (x.shape[0] == 1 < n) else x[idx]
+
+    def take_prep(prep):
+        if prep is None:
+            return None
+        return dataclasses.replace(
+            prep,
+            spectra=prep.spectra[idx],
+            norms=prep.norms[idx],
+            mask_spectra=take(prep.mask_spectra),
+            counts=take(prep.counts),
+        )
+
+    return dataclasses.replace(
+        bank,
+        angles=bank.angles[idx],
+        templates=bank.templates[idx],
+        coverage=bank.coverage[idx],
+        masks=take(bank.masks),
+        prep=take_prep(bank.prep),
+        coarse_templates=take(bank.coarse_templates),
+        coarse_masks=take(bank.coarse_masks),
+        coarse_prep=take_prep(bank.coarse_prep),
+        step_rad=float(step_rad),
+    )
+
+
+def bank_for_step(fine: TemplateBank, theta_step_rad: float) -> TemplateBank | None:
+    """The bank of a rotation step taken from a bank on a finer angle grid (the vision table's),
+    or None where some template angle of the step is not on that grid (to 1e-5 rad)."""
+    target = template_angles(float(theta_step_rad), fine.range_rad)
+    have = np.asarray(fine.angles, np.float64)
+    diff = target[:, None] - have[None, :]
+    if fine.periodic:
+        diff = (diff + math.pi) % _TWO_PI - math.pi
+    idx = np.argmin(np.abs(diff), axis=1)
+    if np.max(np.abs(diff[np.arange(len(target)), idx])) > 1e-5:
+        return None
+    return take_templates(fine, idx, step_rad=theta_step_rad)
