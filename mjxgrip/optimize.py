@@ -986,11 +986,17 @@ def run_workflow(
         )
         timing = []
         with bar:
+            # One generation ahead: generation g + 1 is dispatched before generation g's record
+            # is saved and reported, so the device runs on while the host does that.
+            t0 = time.perf_counter()
+            ahead = step(key, state) if stop > start else None
             for gen in range(start, stop):
-                t0 = time.perf_counter()
-                state, record = step(key, state)
+                state, record = ahead
                 record = host(record)
-                timing.append(time.perf_counter() - t0)
+                ahead = step(key, state) if gen + 1 < stop else None
+                now = time.perf_counter()
+                timing.append(now - t0)
+                t0 = now
                 history.append(record)
                 last = gen + 1 == stop
                 if spec.checkpoint_every and ((gen + 1) % spec.checkpoint_every == 0 or last):
