@@ -360,25 +360,28 @@ def take_templates(bank: TemplateBank, index, *, step_rad: float) -> TemplateBan
     idx = np.asarray(index, np.int32)
     n = bank.num_templates
 
+    def rows(x):  # gathered on the host: no compile per shape
+        return jnp.asarray(np.asarray(x)[idx])
+
     def take(x):  # per-template arrays; a shared mask (1 of n > 1) is kept
-        return x if x is None or (x.shape[0] == 1 < n) else x[idx]
+        return x if x is None or (x.shape[0] == 1 < n) else rows(x)
 
     def take_prep(prep):
         if prep is None:
             return None
         return dataclasses.replace(
             prep,
-            spectra=prep.spectra[idx],
-            norms=prep.norms[idx],
+            spectra=rows(prep.spectra),
+            norms=rows(prep.norms),
             mask_spectra=take(prep.mask_spectra),
             counts=take(prep.counts),
         )
 
     return dataclasses.replace(
         bank,
-        angles=bank.angles[idx],
-        templates=bank.templates[idx],
-        coverage=bank.coverage[idx],
+        angles=rows(bank.angles),
+        templates=rows(bank.templates),
+        coverage=rows(bank.coverage),
         masks=take(bank.masks),
         prep=take_prep(bank.prep),
         coarse_templates=take(bank.coarse_templates),
