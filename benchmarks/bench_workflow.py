@@ -10,6 +10,7 @@ there (default: a temporary folder).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -61,9 +62,10 @@ def bench_context(size: str) -> list[dict]:
     ]
 
 
-def _watch_compiles(t0: float) -> list[dict]:
-    """Record every XLA compile of the process (seconds, and when it ended since t0) and every
-    persistent-cache hit, printed as they happen."""
+@contextlib.contextmanager
+def _watch_compiles(t0: float):
+    """Record every XLA compile in the block (seconds, and when it ended since t0) and every
+    persistent-cache hit, printed as they happen; yields the list of records."""
     from jax import monitoring
 
     seen: list[dict] = []
@@ -81,7 +83,11 @@ def _watch_compiles(t0: float) -> list[dict]:
 
     monitoring.register_event_duration_secs_listener(on_duration)
     monitoring.register_event_listener(on_event)
-    return seen
+    try:
+        yield seen
+    finally:
+        monitoring.unregister_event_duration_listener(on_duration)
+        monitoring.unregister_event_listener(on_event)
 
 
 def bench_workflow(size: str) -> list[dict]:
@@ -101,7 +107,6 @@ def bench_workflow(size: str) -> list[dict]:
         task, optimize=dataclasses.replace(task.optimize, num_generations=gens)
     )
     t0 = time.perf_counter()
-    compiles = _watch_compiles(t0)
     last = [t0]
 
     def on_generation(gen, rec):
@@ -115,7 +120,7 @@ def bench_workflow(size: str) -> list[dict]:
         last[0] = now
 
     keep = os.environ.get("MJXGRIP_BENCH_REPORT")  # keep the report folder there
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, _watch_compiles(t0) as compiles:
         folder = Path(keep or tmp)
         rep = workflow.run(
             task,

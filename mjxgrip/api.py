@@ -191,7 +191,10 @@ def _runtime_model(task: TaskSpec, *, bank=None, images=None):
         backends=(be,),
         repeats=3,
         num_threads=1,  # OpenCV: one image after another on one core (unused by JAX)
-        banks=None if bank is None else functools.partial(vision.bank_for_step, bank),
+        # the bank comes to the host once; each timed bank is a subset of it
+        banks=None
+        if bank is None
+        else functools.partial(vision.bank_for_step, jax.device_get(bank)),
     )
     fit = vision.runtime_model_from_dict(rt[f"{be}_model"])
     where = "1 CPU core" if be == "opencv" else rt["device"]
