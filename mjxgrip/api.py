@@ -28,8 +28,10 @@ import importlib.util
 import json
 import logging
 import math
+import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -300,17 +302,36 @@ def task_context(task: TaskSpec) -> TaskContext:
         return _task_context(task)
 
 
+def _in_thread(fn: Callable[..., Any], *args: Any, name: str) -> Future:
+    """`fn(*args)` in a new daemon thread; its result or exception comes through the Future."""
+    future: Future = Future()
+
+    def run():
+        if future.set_running_or_notify_cancel():
+            try:
+                future.set_result(fn(*args))
+            except BaseException as e:  # noqa: BLE001 - handed to the caller through the future
+                future.set_exception(e)
+
+    threading.Thread(target=run, name=name, daemon=True).start()
+    return future
+
+
 @functools.lru_cache(maxsize=8)
 def _task_context(task: TaskSpec) -> TaskContext:
     grasp.check_grid_centred(task.perturb)
     engine, impl = resolve_engine(task), resolve_impl(task)
+    # The vision state does not depend on the scene: it is computed in a thread while the scene
+    # compiles and its model goes to the device (MuJoCo Warp's set-up, seconds on a GPU). A
+    # daemon thread, so that an error here is raised at once, not after the vision state.
+    vision_future = _in_thread(_vision_state, _vision_key(task), name="mjxgrip-vision")
     sc = scene_lib.build_scene(task)
     mx = None
     if engine == "mjx":
         mx = grasp.put_model(sc.model, impl)
     grid, shape = grasp.grid_perturbations(task.perturb)
     centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
-    table, runtime_model, vision_source = _vision_state(_vision_key(task))
+    table, runtime_model, vision_source = vision_future.result()
     p0 = geometry.FingerParams.from_spec(task.finger)
     blank = float(p0.length * p0.width * p0.depth)
     return TaskContext(

@@ -315,3 +315,49 @@ def test_runtime_model_is_measured_on_the_chosen_matcher(task):
         assert m.label.startswith(backend) and m.label.endswith(f"(measured, {where})")
         icpt, slope = float(m.intercept_s), float(m.per_template_s)
         assert icpt >= 0 and slope >= 0 and icpt + 36 * slope > 0  # matching takes time
+
+
+def test_task_context_builds_the_scene_beside_the_vision_state(task, monkeypatch):
+    """The vision state is computed in its own thread while the scene is built, and an error
+    in the scene is raised at once, not after the vision state."""
+    import threading
+    import time
+
+    from mjxgrip import scene as scene_lib
+
+    api._task_context.cache_clear()
+    started, release, seen = threading.Event(), threading.Event(), {}
+
+    def slow_vision(vtask):
+        seen["vision_thread"] = threading.current_thread().name
+        started.set()
+        release.wait(60.0)
+        return "table", "model", {"source": "test"}
+
+    def scene_while_vision_runs(t, *a, **k):
+        seen["vision_running"] = started.wait(10.0) and not release.is_set()
+        release.set()
+        return build_scene(t, *a, **k)
+
+    build_scene = scene_lib.build_scene
+    monkeypatch.setattr(api, "_vision_state", slow_vision)
+    monkeypatch.setattr(scene_lib, "build_scene", scene_while_vision_runs)
+    try:
+        c = api.task_context(task)
+        assert seen == {"vision_thread": "mjxgrip-vision", "vision_running": True}
+        assert (c.table, c.runtime_model, c.vision_source) == ("table", "model", {"source": "test"})
+
+        api._task_context.cache_clear()
+        release.clear()
+
+        def broken_scene(*a, **k):
+            raise config.ConfigError("finger.length: broken on purpose")
+
+        monkeypatch.setattr(scene_lib, "build_scene", broken_scene)
+        t0 = time.perf_counter()
+        with pytest.raises(config.ConfigError, match="finger.length"):
+            api.task_context(task)
+        assert time.perf_counter() - t0 < 30.0  # not the vision state's 60 s
+    finally:
+        release.set()
+        api._task_context.cache_clear()
