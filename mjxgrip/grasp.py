@@ -16,10 +16,14 @@ Shapes: D designs, P perturbations, T steps. Units: SI (m, rad, s).
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import math
 import os
-from collections.abc import Callable
+import re
+import threading
+import warnings
+from collections.abc import Callable, Iterator
 from typing import Any, NamedTuple
 
 import jax
@@ -43,6 +47,7 @@ __all__ = [
     "control_schedule",
     "initial_qpos",
     "simulate_c",
+    "c_warnings",
     "simulate_mjx",
     "simulate_designs_mjx",
     "designs_per_call",
@@ -190,6 +195,66 @@ def _phase_ends(task: TaskSpec) -> tuple[int, int, int]:
     return na + nc - 1, na + nc + nl - 1, na + nc + nl + nh - 1
 
 
+# MuJoCo's C warnings (mju_warning) go to one process-wide handler. By default it prints them to
+# stdout and appends them to MUJOCO_LOG.TXT in the working directory. While a `c_warnings` block
+# is open, every block open at that time collects them instead (in any thread, the rollout
+# pool's included).
+_c_sinks: list[list[str]] = []
+_c_lock = threading.Lock()
+_c_previous: list[Any] = []
+# A blow-up: C MuJoCo resets that rollout to the model's initial state and goes on, so its final
+# time is short and `classify` reports it as Status.SIM_FAILURE.
+_UNSTABLE = re.compile(
+    r"^Nan, Inf or huge value in Q(POS|VEL|ACC) at DOF \d+\. The simulation is unstable\."
+)
+
+
+def _on_c_warning(message: str) -> None:
+    for sink in list(_c_sinks):
+        sink.append(message)
+
+
+@contextlib.contextmanager
+def c_warnings() -> Iterator[list[str]]:
+    """Collect MuJoCo's C warnings raised inside the block (from any thread) into the yielded
+    list instead of printing them and appending them to MUJOCO_LOG.TXT; the previous handler is
+    restored when the last open block closes."""
+    sink: list[str] = []
+    with _c_lock:
+        if not _c_sinks:
+            _c_previous[:] = [mujoco.get_mju_user_warning()]
+            mujoco.set_mju_user_warning(_on_c_warning)
+        _c_sinks.append(sink)
+    try:
+        yield sink
+    finally:
+        with _c_lock:
+            _c_sinks[:] = [s for s in _c_sinks if s is not sink]
+            if not _c_sinks:
+                mujoco.set_mju_user_warning(_c_previous[0])
+
+
+def _raise_c_warnings(messages: list[str]) -> int:
+    """Blow-ups are counted (they are SIM_FAILUREs in `classify`); any other C warning (e.g. a
+    full contact or constraint buffer, which would change the physics without a failure) is
+    raised once per kind as a RuntimeWarning with its count. Returns the number of blow-ups."""
+    unstable = 0
+    other: dict[str, int] = {}
+    for msg in messages:
+        if _UNSTABLE.match(msg):
+            unstable += 1
+        else:
+            kind = re.sub(r" Time = [-+0-9.eE]+\.?$", "", msg.strip())
+            other[kind] = other.get(kind, 0) + 1
+    for kind, count in other.items():
+        warnings.warn(
+            f"C MuJoCo warned {count} time(s) during the rollouts: {kind}",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    return unstable
+
+
 def simulate_c(
     scene: scene_lib.Scene,
     task: TaskSpec,
@@ -212,7 +277,9 @@ def simulate_c(
       progress: called with the number of rollouts finished after each chunk.
 
     Returns:
-      Snapshots with leading shape (D, P), numpy float64.
+      Snapshots with leading shape (D, P), numpy float64. A rollout that blows up is reset by
+      C MuJoCo (a short `time_hold`: a SIM_FAILURE in `classify`); its warning is not printed
+      (`c_warnings`), and any other C warning is raised as a RuntimeWarning.
     """
     from mujoco import rollout
 
@@ -246,16 +313,18 @@ def simulate_c(
     out = np.empty((total, 3, m0.nq))
     qvel = np.empty((total, m0.nv))
     times = np.empty(total)
-    for start in range(0, total, chunk):
-        stop = min(total, start + chunk)
-        mlist = [models[i // num_perts] for i in range(start, stop)]
-        state, _ = rollout.rollout(mlist, datas, init[start:stop], ctrl, persistent_pool=True)
-        for k, e in enumerate(ends):
-            out[start:stop, k] = state[:, e, qpos_off : qpos_off + m0.nq]
-        qvel[start:stop] = state[:, ends[-1], qvel_off : qvel_off + m0.nv]
-        times[start:stop] = state[:, ends[-1], 0]
-        if progress is not None:
-            progress(stop - start)
+    with c_warnings() as messages:
+        for start in range(0, total, chunk):
+            stop = min(total, start + chunk)
+            mlist = [models[i // num_perts] for i in range(start, stop)]
+            state, _ = rollout.rollout(mlist, datas, init[start:stop], ctrl, persistent_pool=True)
+            for k, e in enumerate(ends):
+                out[start:stop, k] = state[:, e, qpos_off : qpos_off + m0.nq]
+            qvel[start:stop] = state[:, ends[-1], qvel_off : qvel_off + m0.nv]
+            times[start:stop] = state[:, ends[-1], 0]
+            if progress is not None:
+                progress(stop - start)
+    _raise_c_warnings(messages)
     shape = (num_designs, num_perts)
     return Snapshots(
         qpos_close=out[:, 0].reshape(shape + (-1,)),

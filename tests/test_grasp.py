@@ -6,6 +6,7 @@ geometry would violate.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 
@@ -225,3 +226,51 @@ def test_variance_alignment_index_closed_form():
 def test_uncentred_grid_rejected_for_capability_box():
     with pytest.raises(config.ConfigError, match="perturb.y_mm"):
         grasp.check_grid_centred(config.PerturbSpec(y_mm=(-1.0, 2.0, 5)))
+
+
+def test_c_blow_ups_are_sim_failures_and_not_printed(sc, task, capfd, monkeypatch, tmp_path):
+    """A rollout that blows up in C MuJoCo is a SIM_FAILURE; its C warning is neither printed
+    nor appended to MUJOCO_LOG.TXT in the working directory, and the handler is restored."""
+    monkeypatch.chdir(tmp_path)
+    m = copy.copy(sc.model)
+    m.opt.gravity[:] = (0.0, 0.0, -1e12)  # every rollout's first step: huge QACC, reset
+    blowing = dataclasses.replace(sc, model=m)
+    before = mujoco.get_mju_user_warning()
+    out, snaps = _run(blowing, task, _params(task), np.zeros((2, 3)))
+    assert (np.asarray(out.status) == grasp.Status.SIM_FAILURE).all()
+    full_time = (grasp._phase_ends(task)[-1] + 1) * task.sim.timestep_s
+    assert np.all(np.asarray(snaps.time_hold) < 0.5 * full_time)  # reset by C MuJoCo
+    printed = capfd.readouterr()
+    assert "unstable" not in printed.out + printed.err
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert mujoco.get_mju_user_warning() is before
+
+
+def test_other_c_warnings_are_raised_once_per_kind():
+    full = "Too many contacts. Increase arena memory allocation. (ncon = 40) Time = 0.1230."
+    msgs = [
+        "Nan, Inf or huge value in QACC at DOF 0. The simulation is unstable. Time = 0.5520.",
+        full,
+        full.replace("0.1230", "0.2000"),
+    ]
+    with pytest.warns(RuntimeWarning, match=r"2 time\(s\).*Too many contacts") as rec:
+        assert grasp._raise_c_warnings(msgs) == 1
+    assert len(rec) == 1
+    assert grasp._raise_c_warnings(msgs[:1]) == 1  # a blow-up alone warns nothing
+
+
+def test_c_warnings_collects_from_the_rollout_threads():
+    m = mujoco.MjModel.from_xml_string(
+        '<mujoco><option gravity="0 0 -1e12"/><worldbody><body><freejoint/>'
+        '<geom size=".1"/></body></worldbody></mujoco>'
+    )
+    from mujoco import rollout
+
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    init = np.zeros((8, mujoco.mj_stateSize(m, spec)))
+    with grasp.c_warnings() as outer:
+        with grasp.c_warnings() as inner:
+            datas = [mujoco.MjData(m) for _ in range(2)]
+            rollout.rollout([m] * 8, datas, init, np.zeros((1, 3, 0)))
+        assert len(inner) == 8 and all(grasp._UNSTABLE.match(s) for s in inner)
+    assert outer == inner  # both open blocks collected every warning
