@@ -90,6 +90,9 @@ class Metrics(NamedTuple):
     alignment_rate: jax.Array  # over the perturbation grid
     variance_alignment: jax.Array
     compensation_rate: jax.Array  # aligned fraction under this design's vision errors
+    # fraction of all the design's rollouts (grid and compensation grasps) that blew up
+    # (grasp.Status.SIM_FAILURE); they count as failed, unaligned grasps in the rates above
+    sim_failure_rate: jax.Array
     stress_index: jax.Array
     volume_index: jax.Array
     sane: jax.Array  # bool
@@ -542,6 +545,7 @@ def evaluate_batch(key: jax.Array, design: Design, *, task: TaskSpec) -> Metrics
             grid_out.aligned.reshape((num_designs,) + ctx.grid_shape), task.perturb
         )
         comp = out.aligned[:, g:].mean(-1)
+        sim_failure = (out.status == grasp.Status.SIM_FAILURE).mean(-1)
 
     with jax.named_scope("manufacturing"):
         stress, volume, sane = _manufacturing(ctx, finger)
@@ -562,6 +566,7 @@ def evaluate_batch(key: jax.Array, design: Design, *, task: TaskSpec) -> Metrics
         alignment_rate=am.alignment_rate,
         variance_alignment=am.variance_alignment,
         compensation_rate=comp,
+        sim_failure_rate=sim_failure,
         stress_index=stress,
         volume_index=volume,
         sane=sane,

@@ -261,6 +261,20 @@ def _metrics_dict(m: api.Metrics, i: int = 0) -> dict[str, Any]:
     return d
 
 
+def _sim_failures(history, init_d: dict, final_d: dict, grasps: int) -> dict[str, Any]:
+    """Blown-up rollouts: the initial and final design's rates and the optimization's count."""
+    rates = [np.asarray(r.aux["sim_failure_rate"]) for r in history]
+    failed = int(round(sum(float(r.sum()) for r in rates) * grasps))
+    total = sum(r.size for r in rates) * grasps
+    return {
+        "initial_rate": init_d["sim_failure_rate"],
+        "final_rate": final_d["sim_failure_rate"],
+        "rollouts": total,
+        "rollouts_failed": failed,
+        "rate": failed / total if total else 0.0,
+    }
+
+
 def _design_dict(design: api.Design, task: TaskSpec) -> dict[str, Any]:
     f = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], design.finger)
     out = geometry.FingerParams(*[float(x) for x in f]).to_spec_dict()
@@ -625,6 +639,14 @@ def run(
             f"generation 0's ({final_d['compensation_rate']:.1%} on generation 0's alone)"
         )
     lines.append(note)
+    sim_failures = _sim_failures(res.history, init_d, final_d, num_grasps(task))
+    if sim_failures["rollouts_failed"] or init_d["sim_failure_rate"] or final_d["sim_failure_rate"]:
+        lines.append(
+            f"simulation failures (rollouts that blew up; counted as failed grasps): initial "
+            f"{init_d['sim_failure_rate']:.2%}, final {final_d['sim_failure_rate']:.2%}, "
+            f"optimization {sim_failures['rollouts_failed']} of {sim_failures['rollouts']} "
+            f"rollouts ({sim_failures['rate']:.2%})"
+        )
     if budget_msg:
         lines.append(budget_msg)
     wall = time.perf_counter() - t_start
@@ -660,6 +682,8 @@ def run(
             "resumed_from": res.resumed_from,
             "pareto_front": res.pareto,
         },
+        # rollouts of the optimization's candidates that blew up (grasp.Status.SIM_FAILURE)
+        "sim_failures": sim_failures,
         "budget": budget_msg,
         # where the vision table and the runtime model came from (mjxgrip.cache)
         "vision_state": {

@@ -73,6 +73,9 @@ def test_evaluate_batch_shapes_finite_and_one_trace(task, ctx, evaluate, traced)
     assert rt[0] > rt[2] > rt[3] > rt[1]
     assert sd[0] < sd[1]
     assert np.all((np.asarray(m.compensation_rate) >= 0) & (np.asarray(m.compensation_rate) <= 1))
+    # blow-ups are counted, and the task's own V finger hardly has any
+    fail = np.asarray(m.sim_failure_rate)
+    assert np.all((fail >= 0) & (fail <= 1)) and fail[0] < 0.02
 
 
 def test_first_evaluation_of_a_task_inside_jit(task, ctx):
@@ -172,6 +175,11 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     ):
         assert (tmp_path / f).stat().st_size > 0, f
     assert "can compensate: NO" in (tmp_path / "summary.txt").read_text()
+    # the optimization's blown-up rollouts are accounted for
+    sf = rep["sim_failures"]
+    assert sf["rollouts"] == 3 * 6 * workflow.num_grasps(t)
+    assert 0 <= sf["rollouts_failed"] <= sf["rollouts"]
+    assert sf["initial_rate"] == rep["initial"]["metrics"]["sim_failure_rate"]
     # the final design was re-selected on fresh draws, and its answer pools them with gen 0's
     sel, n_comp = rep["final"]["reselection"], t.align.num_compensation_grasps
     assert 2 <= sel["candidates"] <= 6 and sel["draws"] == t.optimize.reselect_draws
