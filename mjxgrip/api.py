@@ -90,8 +90,9 @@ class Metrics(NamedTuple):
     alignment_rate: jax.Array  # over the perturbation grid
     variance_alignment: jax.Array
     compensation_rate: jax.Array  # aligned fraction under this design's vision errors
-    # fraction of all the design's rollouts (grid and compensation grasps) that blew up
-    # (grasp.Status.SIM_FAILURE); they count as failed, unaligned grasps in the rates above
+    # fraction of all the design's rollouts (grid and compensation grasps) classified as
+    # grasp.Status.SIM_FAILURE: blown up, or the part still moving fast (> 5 m/s or rad/s) or
+    # far from the hand at the end of the hold; failed, unaligned grasps in the rates above
     sim_failure_rate: jax.Array
     stress_index: jax.Array
     volume_index: jax.Array

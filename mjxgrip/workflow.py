@@ -642,7 +642,8 @@ def run(
     sim_failures = _sim_failures(res.history, init_d, final_d, num_grasps(task))
     if sim_failures["rollouts_failed"] or init_d["sim_failure_rate"] or final_d["sim_failure_rate"]:
         lines.append(
-            f"simulation failures (rollouts that blew up; counted as failed grasps): initial "
+            "simulation failures (blow-ups, or the part still moving fast at the end of the hold; "
+            f"counted as failed grasps): initial "
             f"{init_d['sim_failure_rate']:.2%}, final {final_d['sim_failure_rate']:.2%}, "
             f"optimization {sim_failures['rollouts_failed']} of {sim_failures['rollouts']} "
             f"rollouts ({sim_failures['rate']:.2%})"
