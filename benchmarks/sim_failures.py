@@ -1,0 +1,127 @@
+"""Where a run's simulation failures come from (C MuJoCo, the oracle).
+
+Reads a `mjxgrip run` folder: `report.json` (the resolved task) and `checkpoint.npz` (every
+candidate's unit parameters and metrics). Prints each candidate's grip force and
+simulation-failure rate, then rolls out the two candidates with the most failures, and the same
+two at the task's own grip force, over the task's perturbation grid at the default time step and
+at two finer ones. Each gives the status counts and, for the failures, their kinds: a C blow-up
+(C MuJoCo reset the rollout: short simulated time), the part still faster than 5 m/s or rad/s at
+the end of the hold, the part thrown more than 0.2 m (the kinds overlap).
+
+Usage: python -m benchmarks.sim_failures RUN_DIR [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks.common import emit, record
+from mjxgrip import config, grasp, scene, workflow
+
+STEPS = {
+    "default": {},
+    "1ms": {"timestep_s": 0.001, "iterations": 50, "ls_iterations": 50},
+    "0.5ms": {
+        "timestep_s": 0.0005,
+        "iterations": 50,
+        "ls_iterations": 50,
+        "contact_timeconst_s": 0.002,
+    },
+}
+
+
+def _candidates(run: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Unit parameters (N, n) and metrics {name: (N,)} of every candidate of a run."""
+    z = np.load(run / "checkpoint.npz", allow_pickle=False)
+    names = json.loads(str(z["header"]))["history_names"]
+    hist = {n: z[f"history_{i:03d}"] for i, n in enumerate(names)}
+    unit = hist[".unit_params"].reshape(-1, hist[".unit_params"].shape[-1])
+    aux = {
+        n[len(".aux['") : -2]: v.reshape(unit.shape[0], *v.shape[2:])
+        for n, v in hist.items()
+        if n.startswith(".aux['")
+    }
+    return unit, aux
+
+
+def _failure_kinds(sc, task, snaps, status) -> dict[str, list[int]]:
+    fail = status == grasp.Status.SIM_FAILURE
+    full_time = sum(grasp.phase_steps(task)) * task.sim.timestep_s
+    a = sc.part_qpos_adr
+    qv = np.nan_to_num(np.asarray(snaps.qvel_hold), nan=1e3)
+    short = np.abs(np.asarray(snaps.time_hold) - full_time) > 0.5 * task.sim.timestep_s
+    fast = np.abs(qv).max(-1) > 5.0
+    thrown = np.linalg.norm(np.asarray(snaps.qpos_hold)[..., a : a + 2], axis=-1) > 0.2
+    return {
+        "c_blow_up": (fail & short).sum(-1).tolist(),
+        "fast": (fail & fast).sum(-1).tolist(),
+        "thrown": (fail & thrown).sum(-1).tolist(),
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("run", help="a `mjxgrip run` output folder")
+    ap.add_argument("--out", default="")
+    args = ap.parse_args(argv)
+    run = Path(args.run)
+    report = json.loads((run / "report.json").read_text())
+    task = config.apply_overrides(config.TaskSpec(), report["config"])
+    unit, aux = _candidates(run)
+    force = np.asarray(workflow.unit_to_design(jnp.asarray(unit), task).finger.force)
+    fail = aux["sim_failure_rate"]
+    order = np.argsort(force)
+    emit(
+        record(
+            "sim_failures_by_force",
+            run=str(run),
+            candidates=int(unit.shape[0]),
+            force_n=force[order].round(1).tolist(),
+            sim_failure_rate=fail[order].round(4).tolist(),
+            alignment_rate=aux["alignment_rate"][order].round(4).tolist(),
+        ),
+        args.out,
+    )
+    worst = np.argsort(-fail)[:2]
+    units = np.concatenate([unit[worst], unit[worst]])
+    finger = workflow.unit_to_design(jnp.asarray(units), task).finger
+    finger = finger._replace(
+        force=finger.force.at[2:].set(jnp.float32(task.finger.force_n))
+    )  # the same two at the task's own grip force
+    finger = jax.tree_util.tree_map(np.asarray, finger)
+    perts, shape = grasp.grid_perturbations(task.perturb)
+    centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))  # aligned against
+    for name, fields in STEPS.items():
+        t = dataclasses.replace(task, sim=dataclasses.replace(task.sim, **fields))
+        sc = scene.build_scene(t)
+        snaps = grasp.simulate_c(sc, t, finger, perts)
+        out = grasp.classify_host(sc, t, snaps, finger.stroke, nominal=centre)
+        status = np.asarray(out.status)
+        emit(
+            record(
+                "sim_failures_time_step",
+                steps=name,
+                sim=fields,
+                force_n=np.asarray(finger.force).tolist(),
+                grasps=int(perts.shape[0]),
+                status_counts=[
+                    np.bincount(s, minlength=len(grasp.Status)).tolist() for s in status
+                ],
+                aligned=np.asarray(out.aligned).sum(-1).tolist(),
+                failure_kinds=_failure_kinds(sc, t, snaps, status),
+            ),
+            args.out,
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
