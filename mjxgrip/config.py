@@ -456,6 +456,10 @@ class OptimizeSpec:
     # what `mjxgrip run` optimizes: these finger parameters (within geometry.PARAM_BOUNDS) and
     # the vision rotation step in [vision.table_step_deg, max_theta_step_deg]
     finger_params: tuple[str, ...] = ("cutdepth", "cutangle", "depth", "width", "force")
+    # the search range of each `finger_params` entry in its FingerSpec unit (mm, deg, N), e.g.
+    # your gripper's force range: one [lo, hi] per entry, in order, inside geometry.PARAM_BOUNDS
+    # and around the task's finger; empty = PARAM_BOUNDS for all
+    finger_ranges: tuple[tuple[float, float], ...] = ()
     max_theta_step_deg: float = 20.0
 
     def __post_init__(self):
@@ -478,6 +482,17 @@ class OptimizeSpec:
             _check_choice("optimize", "finger_params[]", name, FINGER_FIELDS)
         if len(set(self.finger_params)) != len(self.finger_params):
             raise ConfigError(f"optimize.finger_params = {list(self.finger_params)} has duplicates")
+        if self.finger_ranges and len(self.finger_ranges) != len(self.finger_params):
+            raise ConfigError(
+                f"optimize.finger_ranges has {len(self.finger_ranges)} entries: give one [lo, hi] "
+                f"per optimize.finger_params entry {list(self.finger_params)}, or none"
+            )
+        for i, (lo, hi) in enumerate(self.finger_ranges):
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ConfigError(
+                    f"optimize.finger_ranges[{i}] = [{lo}, {hi}] (for {self.finger_params[i]}) "
+                    "must be finite with lo < hi"
+                )
 
 
 @dataclasses.dataclass(frozen=True)

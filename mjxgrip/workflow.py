@@ -13,8 +13,9 @@
    summary.txt.
 
 The search space is the unit cube over `optimize.finger_params` (mapped linearly onto
-`geometry.PARAM_BOUNDS`) plus the rotation step (onto [vision.table_step_deg,
-optimize.max_theta_step_deg]); the other finger parameters stay at the task's values.
+`optimize.finger_ranges`, by default `geometry.PARAM_BOUNDS`) plus the rotation step (onto
+[vision.table_step_deg, optimize.max_theta_step_deg]); the other finger parameters stay at the
+task's values.
 """
 
 from __future__ import annotations
@@ -33,15 +34,39 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxgrip import api, geometry, grasp, optimize, parallel
-from mjxgrip.config import TaskSpec, apply_overrides, builtin_config, task_to_dict
+from mjxgrip.config import ConfigError, TaskSpec, apply_overrides, builtin_config, task_to_dict
 
 __all__ = ["unit_to_design", "design_to_unit", "JointObjective", "cpu_budget", "run"]
 
 
 def _space(task: TaskSpec) -> list[tuple[str, float, float]]:
-    names = [(n, *geometry.PARAM_BOUNDS[n]) for n in task.optimize.finger_params]
+    """The search space: (name, lo, hi) in SI units per optimized parameter, the rotation step
+    last. Raises ConfigError if an `optimize.finger_ranges` entry leaves `PARAM_BOUNDS` or does
+    not hold the task's finger (whose evaluation is the run's initial answer)."""
+    opt = task.optimize
+    ranges = opt.finger_ranges or [None] * len(opt.finger_params)
+    space = []
+    for i, (name, rng) in enumerate(zip(opt.finger_params, ranges, strict=True)):
+        lo, hi = geometry.PARAM_BOUNDS[name]
+        if rng is not None:
+            key, factor, unit = geometry._SPEC_KEYS[name]
+            tol = 1e-6 * (hi - lo)
+            if not (lo - tol <= rng[0] / factor and rng[1] / factor <= hi + tol):
+                raise ConfigError(
+                    f"optimize.finger_ranges[{i}] = [{rng[0]:g}, {rng[1]:g}] for {key} is out of "
+                    f"range: allowed within [{lo * factor:g}, {hi * factor:g}] {unit}".rstrip()
+                )
+            value = float(getattr(task.finger, key)) / factor  # host-side: also under a trace
+            lo, hi = max(lo, rng[0] / factor), min(hi, rng[1] / factor)
+            if not (lo - tol <= value <= hi + tol):
+                raise ConfigError(
+                    f"finger.{key} = {value * factor:g} is outside its search range "
+                    f"optimize.finger_ranges[{i}] = [{rng[0]:g}, {rng[1]:g}]: the task's finger "
+                    "is the initial design and must lie inside"
+                )
+        space.append((name, lo, hi))
     lo, hi = api._step_bounds(task)
-    return names + [("theta_step", lo, hi)]
+    return space + [("theta_step", lo, hi)]
 
 
 def unit_to_design(unit: jax.Array, task: TaskSpec) -> api.Design:
@@ -471,6 +496,7 @@ def run(
         print(budget_msg, flush=True)
     init = api.initial_design(task)
     api.check_design(init, task)
+    _space(task)  # the search ranges, before the long preparation
     print(
         f"preparing the task (engine {api.engine_label(task)}: scene, vision table of "
         f"{task.align.num_vision_scenes} scenes, runtime model)...",

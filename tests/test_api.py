@@ -147,6 +147,44 @@ def test_unit_design_roundtrip(task):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
 
 
+_RANGES = [[1, 8], [60, 120], [10, 30], [6, 20], [10, 40]]  # mm, deg, mm, mm, N
+
+
+def test_search_ranges_bound_every_candidate_and_keep_the_initial_design(task):
+    t = dataclasses.replace(
+        task, optimize=dataclasses.replace(task.optimize, finger_ranges=tuple(map(tuple, _RANGES)))
+    )
+    unit = jax.random.uniform(jax.random.key(0), (256, 6))
+    to_design = jax.jit(lambda u: workflow.unit_to_design(u, t))  # as in the generation step
+    f = to_design(jnp.concatenate([unit, jnp.zeros((1, 6)), jnp.ones((1, 6))]))
+    scale = {"cutdepth": 1e3, "cutangle": 180 / np.pi, "depth": 1e3, "width": 1e3, "force": 1.0}
+    for name, (lo, hi) in zip(t.optimize.finger_params, _RANGES, strict=True):
+        v = np.asarray(getattr(f.finger, name)) * scale[name]
+        assert np.all((v >= lo - 1e-4) & (v <= hi + 1e-4)), name
+        np.testing.assert_allclose(v[-2:], [lo, hi], rtol=1e-5)  # unit 0 and 1: the range ends
+    # the task's finger maps into the narrower box and back unchanged
+    d = api.initial_design(t)
+    d2 = workflow.unit_to_design(jnp.asarray(workflow.design_to_unit(d, t))[None], t)
+    for a, b in zip(jax.tree_util.tree_leaves(d), jax.tree_util.tree_leaves(d2), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize(
+    "ranges, match",
+    [
+        ([[1, 8]], r"finger_ranges has 1 entries: give one \[lo, hi\] per"),
+        ([*_RANGES[:4], [40, 10]], r"finger_ranges\[4\] = \[40.0, 10.0\] \(for force\) .*lo < hi"),
+        ([*_RANGES[:4], [10, 300]], r"finger_ranges\[4\] = \[10, 300\] for force_n .*\[0, 200\] N"),
+        ([*_RANGES[:4], [30, 60]], r"finger.force_n = 20 is outside .*finger_ranges\[4\]"),
+    ],
+)
+def test_bad_search_ranges_name_the_field(ranges, match, tmp_path):
+    with pytest.raises(config.ConfigError, match=match):
+        t = config.load_task(None, [f"optimize.finger_ranges={ranges}"])
+        workflow.run(t, tmp_path, progress=False)  # refused before the task's preparation
+    assert not any(tmp_path.iterdir())
+
+
 def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp_path, monkeypatch):
     """Flat finger + 20 deg quantization: reported as unable to compensate; CMA-ES improves it."""
     t = dataclasses.replace(
