@@ -287,7 +287,7 @@ def _metrics_dict(m: api.Metrics, i: int = 0) -> dict[str, Any]:
 
 
 def _sim_failures(history, init_d: dict, final_d: dict, grasps: int) -> dict[str, Any]:
-    """Blown-up rollouts: the initial and final design's rates and the optimization's count."""
+    """Simulation failures: the initial and final design's rates and the optimization's count."""
     rates = [np.asarray(r.aux["sim_failure_rate"]) for r in history]
     failed = int(round(sum(float(r.sum()) for r in rates) * grasps))
     total = sum(r.size for r in rates) * grasps
@@ -709,7 +709,8 @@ def run(
             "resumed_from": res.resumed_from,
             "pareto_front": res.pareto,
         },
-        # rollouts of the optimization's candidates that blew up (grasp.Status.SIM_FAILURE)
+        # simulation failures (grasp.Status.SIM_FAILURE): the initial and the final design's
+        # rates and the optimization's rollouts
         "sim_failures": sim_failures,
         "budget": budget_msg,
         # where the vision table and the runtime model came from (mjxgrip.cache)

@@ -73,7 +73,7 @@ def test_evaluate_batch_shapes_finite_and_one_trace(task, ctx, evaluate, traced)
     assert rt[0] > rt[2] > rt[3] > rt[1]
     assert sd[0] < sd[1]
     assert np.all((np.asarray(m.compensation_rate) >= 0) & (np.asarray(m.compensation_rate) <= 1))
-    # blow-ups are counted, and the task's own V finger hardly has any
+    # simulation failures are counted, and the task's own V finger hardly has any
     fail = np.asarray(m.sim_failure_rate)
     assert np.all((fail >= 0) & (fail <= 1)) and fail[0] < 0.02
 
@@ -213,7 +213,7 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     ):
         assert (tmp_path / f).stat().st_size > 0, f
     assert "can compensate: NO" in (tmp_path / "summary.txt").read_text()
-    # the optimization's blown-up rollouts are accounted for
+    # the optimization's simulation failures are accounted for
     sf = rep["sim_failures"]
     assert sf["rollouts"] == 3 * 6 * workflow.num_grasps(t)
     assert 0 <= sf["rollouts_failed"] <= sf["rollouts"]
