@@ -25,11 +25,12 @@ def _has_gpu() -> bool:
 
 
 def pytest_collection_modifyitems(config, items):
-    run_slow = os.environ.get("MJXGRIP_SLOW") == "1" or os.environ.get("CI") != "true"
+    # the README's test command runs the same tests on a laptop as in CI: slow ones on request
+    run_slow = os.environ.get("MJXGRIP_SLOW") == "1"
     gpu = None
     for item in items:
         if "slow" in item.keywords and not run_slow:
-            item.add_marker(pytest.mark.skip(reason="slow test: set MJXGRIP_SLOW=1 to run in CI"))
+            item.add_marker(pytest.mark.skip(reason="slow test: set MJXGRIP_SLOW=1 to run it"))
         if "gpu" in item.keywords:
             if gpu is None:
                 gpu = _has_gpu()
