@@ -4,9 +4,9 @@ Reads a `mjxgrip run` folder: `report.json` (the resolved task) and `checkpoint.
 candidate's unit parameters and metrics). Prints each candidate's grip force and
 simulation-failure rate, then rolls out the two candidates with the most failures, and the same
 two at the task's own grip force, over the task's perturbation grid at the default time step and
-at two finer ones. Each gives the status counts and, for the failures, their kinds: a C blow-up
-(C MuJoCo reset the rollout: short simulated time), the part still faster than 5 m/s or rad/s at
-the end of the hold, the part thrown more than 0.2 m (the kinds overlap).
+at two finer ones. Each gives the status counts and, for the failures, their kinds
+(`grasp.sim_failure_kinds`: a C blow-up, the part still fast at the end of the hold, thrown, ...;
+they overlap).
 
 Usage: python -m benchmarks.sim_failures RUN_DIR [--out FILE]
 """
@@ -50,21 +50,6 @@ def _candidates(run: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         if n.startswith(".aux['")
     }
     return unit, aux
-
-
-def _failure_kinds(sc, task, snaps, status) -> dict[str, list[int]]:
-    fail = status == grasp.Status.SIM_FAILURE
-    full_time = sum(grasp.phase_steps(task)) * task.sim.timestep_s
-    a = sc.part_qpos_adr
-    qv = np.nan_to_num(np.asarray(snaps.qvel_hold), nan=1e3)
-    short = np.abs(np.asarray(snaps.time_hold) - full_time) > 0.5 * task.sim.timestep_s
-    fast = np.abs(qv).max(-1) > 5.0
-    thrown = np.linalg.norm(np.asarray(snaps.qpos_hold)[..., a : a + 2], axis=-1) > 0.2
-    return {
-        "c_blow_up": (fail & short).sum(-1).tolist(),
-        "fast": (fail & fast).sum(-1).tolist(),
-        "thrown": (fail & thrown).sum(-1).tolist(),
-    }
 
 
 def main(argv=None) -> int:
@@ -116,7 +101,10 @@ def main(argv=None) -> int:
                     np.bincount(s, minlength=len(grasp.Status)).tolist() for s in status
                 ],
                 aligned=np.asarray(out.aligned).sum(-1).tolist(),
-                failure_kinds=_failure_kinds(sc, t, snaps, status),
+                failure_kinds={
+                    k: (np.asarray(v) & (status == grasp.Status.SIM_FAILURE)).sum(-1).tolist()
+                    for k, v in grasp.sim_failure_kinds(sc, t, snaps).items()
+                },
             ),
             args.out,
         )

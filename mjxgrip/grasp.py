@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import enum
+import functools
 import math
 import os
 import re
@@ -53,6 +54,7 @@ __all__ = [
     "designs_per_call",
     "classify",
     "classify_host",
+    "sim_failure_kinds",
     "alignment_metrics",
     "capability_box",
     "phase_steps",
@@ -622,6 +624,39 @@ def _in_hand(scene: scene_lib.Scene, task: TaskSpec, qpos: jax.Array) -> jax.Arr
     return jnp.stack([pos[..., 0], pos[..., 1], _yaw(quat), pos[..., 2] - hand_z], -1)
 
 
+def _finite_part_position(scene: scene_lib.Scene, qpos: jax.Array) -> jax.Array:
+    a = scene.part_qpos_adr
+    return jnp.where(jnp.isfinite(qpos[..., a : a + 3]), qpos[..., a : a + 3], 1e3)
+
+
+def sim_failure_kinds(
+    scene: scene_lib.Scene, task: TaskSpec, snaps: Snapshots
+) -> dict[str, jax.Array]:
+    """Why rollouts are simulation failures: boolean (D, P) per kind (they overlap; `classify`
+    calls a rollout a SIM_FAILURE when any is true). Pure jnp; numpy inputs work too.
+
+    Kinds: "non_finite" (NaN or Inf in a snapshot), "c_reset" (C MuJoCo reset an unstable
+    rollout: its simulated time is short), "fast" (the part or a joint faster than 5 m/s or
+    rad/s at the end of the hold), "thrown" (the part more than 0.2 m from the hand's axis),
+    "launched" (the part more than 5 cm above the hand).
+    """
+    qpos = [jnp.asarray(x, jnp.float32) for x in snaps[:3]]
+    qvel_h = jnp.asarray(snaps.qvel_hold, jnp.float32)
+    finite = jnp.all(jnp.isfinite(qvel_h), -1)
+    for q in qpos:
+        finite &= jnp.all(jnp.isfinite(q), -1)
+    part_h = _finite_part_position(scene, qpos[2])
+    dt = task.sim.timestep_s
+    expected_t = _phase_ends(task)[-1] * dt + dt
+    return {
+        "non_finite": ~finite,
+        "c_reset": jnp.abs(jnp.asarray(snaps.time_hold, jnp.float32) - expected_t) > 0.5 * dt,
+        "fast": jnp.max(jnp.abs(jnp.where(jnp.isfinite(qvel_h), qvel_h, 1e3)), -1) > 5.0,
+        "thrown": jnp.linalg.norm(part_h[..., :2], axis=-1) > 0.2,
+        "launched": _in_hand(scene, task, qpos[2])[..., 3] > 0.05,
+    }
+
+
 def classify(
     scene: scene_lib.Scene,
     task: TaskSpec,
@@ -642,28 +677,21 @@ def classify(
       Outcomes with leading shape (D, P).
     """
     qpos_c, qpos_l, qpos_h = (jnp.asarray(x, jnp.float32) for x in snaps[:3])
-    qvel_h = jnp.asarray(snaps.qvel_hold, jnp.float32)
     a = scene.part_qpos_adr
     lift = task.sim.lift_mm * 1e-3
-    finite = jnp.all(jnp.isfinite(qpos_h), -1) & jnp.all(jnp.isfinite(qvel_h), -1)
-    finite &= jnp.all(jnp.isfinite(qpos_c), -1) & jnp.all(jnp.isfinite(qpos_l), -1)
-    part_h = jnp.where(jnp.isfinite(qpos_h[..., a : a + 3]), qpos_h[..., a : a + 3], 1e3)
+    part_h = _finite_part_position(scene, qpos_h)
     pose_l = _in_hand(scene, task, qpos_l)
     pose_h = _in_hand(scene, task, qpos_h)
-    expected_t = _phase_ends(task)[-1] * task.sim.timestep_s + task.sim.timestep_s
-    blowup = (
-        jnp.abs(jnp.asarray(snaps.time_hold, jnp.float32) - expected_t) > 0.5 * task.sim.timestep_s
-    )
-    blowup |= jnp.max(jnp.abs(jnp.where(jnp.isfinite(qvel_h), qvel_h, 1e3)), -1) > 5.0
-    blowup |= jnp.linalg.norm(part_h[..., :2], axis=-1) > 0.2
-    blowup |= pose_h[..., 3] > 0.05  # the part above the hand: launched
+    kinds = sim_failure_kinds(scene, task, snaps)
+    finite = ~kinds["non_finite"]
+    failed = functools.reduce(jnp.logical_or, kinds.values())
     lifted = part_h[..., 2] - scene.part_rest_z_m > 0.5 * lift
     jaw = qpos_c[..., scene.finger_qpos_adr[0]]
     blocked = jaw < jnp.asarray(stroke, jnp.float32)[..., None] / 2 - 5e-4
     slip = jnp.abs(pose_h[..., :2] - pose_l[..., :2]).max(-1) > 0.5e-3
     slip |= jnp.abs(_wrap(pose_h[..., 2] - pose_l[..., 2])) > math.radians(1.0)
     status = jnp.where(
-        ~finite | blowup,
+        failed,
         Status.SIM_FAILURE,
         jnp.where(
             lifted,

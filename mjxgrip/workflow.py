@@ -665,14 +665,13 @@ def run(
             f"generation 0's ({final_d['compensation_rate']:.1%} on generation 0's alone)"
         )
     lines.append(note)
-    sim_failures = _sim_failures(res.history, init_d, final_d, num_grasps(task))
-    if sim_failures["rollouts_failed"] or init_d["sim_failure_rate"] or final_d["sim_failure_rate"]:
+    sf = _sim_failures(res.history, init_d, final_d, num_grasps(task))
+    if sf["rollouts_failed"] or sf["initial_rate"] or sf["final_rate"]:
         lines.append(
             "simulation failures (blow-ups, or the part still moving fast at the end of the hold; "
-            f"counted as failed grasps): initial "
-            f"{init_d['sim_failure_rate']:.2%}, final {final_d['sim_failure_rate']:.2%}, "
-            f"optimization {sim_failures['rollouts_failed']} of {sim_failures['rollouts']} "
-            f"rollouts ({sim_failures['rate']:.2%})"
+            f"counted as failed grasps): initial {sf['initial_rate']:.2%}, final "
+            f"{sf['final_rate']:.2%}, optimization {sf['rollouts_failed']} of {sf['rollouts']} "
+            f"rollouts ({sf['rate']:.2%})"
         )
     if budget_msg:
         lines.append(budget_msg)
@@ -711,7 +710,7 @@ def run(
         },
         # simulation failures (grasp.Status.SIM_FAILURE): the initial and the final design's
         # rates and the optimization's rollouts
-        "sim_failures": sim_failures,
+        "sim_failures": sf,
         "budget": budget_msg,
         # where the vision table and the runtime model came from (mjxgrip.cache)
         "vision_state": {
