@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.common import emit, record
-from mjxgrip import config, grasp, scene, workflow
+from mjxgrip import config, grasp, optimize, scene, workflow
 
 STEPS = {
     "default": {},
@@ -40,9 +40,8 @@ STEPS = {
 
 def _candidates(run: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Unit parameters (N, n) and metrics {name: (N,)} of every candidate of a run."""
-    z = np.load(run / "checkpoint.npz", allow_pickle=False)
-    names = json.loads(str(z["header"]))["history_names"]
-    hist = {n: z[f"history_{i:03d}"] for i, n in enumerate(names)}
+    header, arrays = optimize._read_checkpoint(run / "checkpoint.npz")
+    hist = {n: arrays[f"history_{i:03d}"] for i, n in enumerate(header["history_names"])}
     unit = hist[".unit_params"].reshape(-1, hist[".unit_params"].shape[-1])
     aux = {
         n[len(".aux['") : -2]: v.reshape(unit.shape[0], *v.shape[2:])
@@ -83,7 +82,7 @@ def main(argv=None) -> int:
     )  # the same two at the task's own grip force
     finger = jax.tree_util.tree_map(np.asarray, finger)
     perts, shape = grasp.grid_perturbations(task.perturb)
-    centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))  # aligned against
+    centre = grasp.grid_centre(shape)  # aligned against
     for name, fields in STEPS.items():
         t = dataclasses.replace(task, sim=dataclasses.replace(task.sim, **fields))
         sc = scene.build_scene(t)

@@ -53,7 +53,7 @@ def main(argv=None) -> int:
     grid, shape = grasp.grid_perturbations(base.perturb)
     uniform = np.array(grasp.sample_perturbations(jax.random.key(1), base.perturb, 600))
     perts = np.concatenate([grid, uniform]).astype(np.float32)
-    centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
+    centre = grasp.grid_centre(shape)
     ref = default = None
     for name in args.variants.split(","):
         fields = {k: v for k, v in VARIANTS[name].items() if k != "jitter" and "." not in k}

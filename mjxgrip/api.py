@@ -334,7 +334,7 @@ def _task_context(task: TaskSpec) -> TaskContext:
     if engine == "mjx":
         mx = grasp.put_model(sc.model, impl)
     grid, shape = grasp.grid_perturbations(task.perturb)
-    centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
+    centre = grasp.grid_centre(shape)
     table, runtime_model, vision_source = vision_future.result()
     p0 = geometry.FingerParams.from_spec(task.finger)
     blank = float(p0.length * p0.width * p0.depth)
@@ -709,7 +709,7 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
     else:
         sc = scene_lib.build_scene(task)
     perts, shape = grasp.grid_perturbations(task.perturb)
-    centre = int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
+    centre = grasp.grid_centre(shape)
     batch = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], params)
     t0 = time.perf_counter()
     bar = tqdm(

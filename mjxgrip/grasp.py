@@ -44,6 +44,7 @@ __all__ = [
     "AlignMetrics",
     "grid_axes",
     "grid_perturbations",
+    "grid_centre",
     "sample_perturbations",
     "control_schedule",
     "initial_qpos",
@@ -126,6 +127,12 @@ def grid_perturbations(spec: PerturbSpec) -> tuple[np.ndarray, tuple[int, int, i
     xs, ys, ts = grid_axes(spec)
     grid = np.stack(np.meshgrid(xs, ys, ts, indexing="ij"), axis=-1).reshape(-1, 3)
     return grid.astype(np.float32), (len(xs), len(ys), len(ts))
+
+
+def grid_centre(shape: tuple[int, int, int]) -> int:
+    """Row of `grid_perturbations` holding the grid's centre (the unperturbed grasp of a centred
+    grid, `check_grid_centred`): the reference of the in-hand pose in `classify(nominal=...)`."""
+    return int(np.ravel_multi_index(tuple(n // 2 for n in shape), shape))
 
 
 def sample_perturbations(key: jax.Array, spec: PerturbSpec, num: int) -> jax.Array:

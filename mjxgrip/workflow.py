@@ -50,7 +50,7 @@ def _space(task: TaskSpec) -> list[tuple[str, float, float]]:
         lo, hi = geometry.PARAM_BOUNDS[name]
         if rng is not None:
             key, factor, unit = geometry._SPEC_KEYS[name]
-            tol = 1e-6 * (hi - lo)
+            tol = geometry._bound_slack(name)  # float32 rounding, as check_finger_params
             if not (lo - tol <= rng[0] / factor and rng[1] / factor <= hi + tol):
                 raise ConfigError(
                     f"optimize.finger_ranges[{i}] = [{rng[0]:g}, {rng[1]:g}] for {key} is out of "
