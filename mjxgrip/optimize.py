@@ -846,6 +846,15 @@ def _compile_ahead(pool: ThreadPoolExecutor, fn: Any, args: tuple) -> Future | N
     return pool.submit(lower(*args).compile)
 
 
+def _trace_ahead(fn: Callable[[], Any]) -> Any:
+    """`fn()` (a trace, returning what to compile ahead), or None after logging its failure."""
+    try:
+        return fn()
+    except Exception as e:  # the later call traces again and raises
+        log.warning("compiling ahead failed (%s); compiling again where it is used", e)
+        return None
+
+
 @functools.lru_cache(maxsize=16)
 def compiled(evaluate: Objective, spec: OptimizeSpec):
     """(generation step, single evaluation), jitted once per (objective, spec): repeated or
@@ -870,7 +879,7 @@ def run_workflow(
     optimize_if_compensates: bool = False,
     on_generation: Callable[[int, GenerationRecord], None] | None = None,
     mesh: Any = None,
-    compile_during: Sequence[Callable[[], Any]] = (),
+    compile_ahead: Sequence[Callable[[], Any]] = (),
 ) -> WorkflowResult:
     """Evaluate the initial design, optimize with CMA-ES (checkpoint each generation), report.
 
@@ -897,9 +906,15 @@ def run_workflow(
         population over (`parallel.sharded_generation_step`), also across processes: every
         process then runs this function (SPMD), process 0 writes the checkpoint and the files,
         and every process resumes from the same checkpoint. None = one device.
-      compile_during: callables run in a background thread while the generations run (the
-        caller's compiles of what comes after them, e.g. `jitted.lower(...).compile()`); an
-        exception there is logged, not raised (the later call compiles again and raises).
+      compile_ahead: the caller's programs for after the generations, as callables that
+        trace them and return a `jax.stages.Lowered` (e.g. `lambda: jitted.lower(...)`). They
+        run here, before anything is executed; the XLA compiles of what they return run in a
+        background thread while the generations run. An exception in either is logged, not
+        raised (the later call compiles again and raises).
+
+    Every trace runs on this thread, before the first execution: tracing a MuJoCo Warp
+    rollout loads and defines Warp kernels, and a trace in a thread beside a running Warp
+    launch crashed the process (a segfault in the launch, H100, 2026-12-17).
 
     The initial evaluation and the generation step are traced here, one after the other, and
     compiled side by side in two threads (one XLA compile keeps about one core busy).
@@ -961,6 +976,7 @@ def run_workflow(
     pool = ThreadPoolExecutor(2, thread_name_prefix="mjxgrip-compile")
     init_ready = _compile_ahead(pool, evaluate_once, init_args)
     step_ready = _compile_ahead(pool, step, (key, state)) if start < spec.num_generations else None
+    lowered = [_trace_ahead(fn) for fn in compile_ahead] if start < spec.num_generations else []
     try:
         if init_ready is not None:
             init_ready.result()
@@ -980,7 +996,7 @@ def run_workflow(
         if stop > start:
             if step_ready is not None:
                 step_ready.result()
-            during = [pool.submit(fn) for fn in compile_during]
+            during = [pool.submit(low.compile) for low in lowered if low is not None]
         bar = tqdm(
             total=stop, initial=start, desc="CMA-ES", unit="gen", disable=not (progress and primary)
         )

@@ -166,13 +166,13 @@ def compiled_draws(task: TaskSpec) -> Callable[[jax.Array, jax.Array], dict[str,
     )
 
 
-def compile_draws(task: TaskSpec) -> None:
-    """Compile `compiled_draws(task)` for the re-selection's shapes (`reselect`'s keys and its
-    population batch), so that its call runs without compiling: the workflow does this in the
-    background while the generations run."""
+def lower_draws(task: TaskSpec) -> jax.stages.Lowered:
+    """`compiled_draws(task)` traced for the re-selection's shapes (`reselect`'s keys and its
+    population batch): the workflow traces it before the generations and compiles it in the
+    background while they run, so that the re-selection's call runs without compiling."""
     keys = jax.random.split(jax.random.key(0), task.optimize.reselect_draws)
     unit = jnp.zeros((population(task), len(_space(task))), jnp.float32)
-    compiled_draws(task).lower(keys, unit).compile()
+    return compiled_draws(task).lower(keys, unit)
 
 
 def draws_from_evaluate(
@@ -551,8 +551,8 @@ def run(
         optimize_if_compensates=optimize_always,
         on_generation=on_generation,
         mesh=mesh,
-        # the re-selection's batch compiles while the generations run
-        compile_during=[functools.partial(compile_draws, task)]
+        # the re-selection's batch, traced before and compiled while the generations run
+        compile_ahead=[functools.partial(lower_draws, task)]
         if mesh is None and task.optimize.reselect_draws
         else [],
     )

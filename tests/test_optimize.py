@@ -473,12 +473,17 @@ def test_workflow_stops_when_the_initial_design_compensates(tmp_path):
 
 def test_workflow_compiles_ahead_once_each(tmp_path, caplog):
     """The initial evaluation and the generation step are compiled ahead, side by side, and the
-    calls run that compiled code (no second compile); `compile_during` runs beside the
-    generations, and its failure is a warning, not an error."""
-    ran = []
+    calls run that compiled code (no second compile); a `compile_ahead` program is traced on
+    the calling thread (a MuJoCo Warp trace beside a running Warp launch crashes) and compiled
+    in the pool, and its failure is a warning, not an error."""
+    traced = []
 
-    def during():
-        ran.append(threading.current_thread().name)
+    def _after_the_generations(x):
+        return jnp.cos(x) * 3.0
+
+    def ahead():
+        traced.append(threading.current_thread())
+        return jax.jit(_after_the_generations).lower(jnp.ones(3))
 
     def broken():
         raise RuntimeError("no compiler today")
@@ -499,15 +504,15 @@ def test_workflow_compiles_ahead_once_each(tmp_path, caplog):
                 evaluate=objective,
                 x0=X0_3,
                 progress=False,
-                compile_during=[during, broken],
+                compile_ahead=[ahead, broken],
             )
     finally:
         monitoring.unregister_event_duration_listener(on_compile)
     assert len(res.history) == 2
-    for name in ("jit(generation_step)", "jit(call_objective)"):
+    for name in ("jit(generation_step)", "jit(call_objective)", "jit(_after_the_generations)"):
         threads = [t for f, t in compiles if f == name]  # one compile, in the pool
         assert len(threads) == 1 and threads[0].startswith("mjxgrip-compile"), compiles
-    assert ran and ran[0].startswith("mjxgrip-compile")
+    assert traced == [threading.current_thread()]
     assert any(
         "compiling ahead failed (no compiler today)" in r.getMessage() for r in caplog.records
     )
