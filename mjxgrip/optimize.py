@@ -907,10 +907,11 @@ def run_workflow(
         process then runs this function (SPMD), process 0 writes the checkpoint and the files,
         and every process resumes from the same checkpoint. None = one device.
       compile_ahead: the caller's programs for after the generations, as callables that
-        trace them and return a `jax.stages.Lowered` (e.g. `lambda: jitted.lower(...)`). They
-        run here, before anything is executed; the XLA compiles of what they return run in a
-        background thread while the generations run. An exception in either is logged, not
-        raised (the later call compiles again and raises).
+        trace them and return a `jax.stages.Lowered` (e.g. `lambda: jitted.lower(...)`).
+        Where generations are due they run here, before anything is executed; the XLA
+        compiles of what they return run in a background thread while the generations run.
+        An exception in either is logged, not raised (the later call compiles again and
+        raises).
 
     Every trace runs on this thread, before the first execution: tracing a MuJoCo Warp
     rollout loads and defines Warp kernels, and a trace in a thread beside a running Warp
