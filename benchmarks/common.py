@@ -11,6 +11,7 @@ import subprocess
 import time
 from collections.abc import Callable
 from importlib import metadata
+from pathlib import Path
 from typing import Any
 
 _LIBS = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "warp-lang", "opencv-python-headless", "numpy")
@@ -116,3 +117,22 @@ def _jsonable(x: Any) -> Any:
     except ImportError:  # pragma: no cover
         pass
     return str(x)
+
+
+def run_folder_args(argv=None) -> tuple[Path, dict[str, Any], Any, str]:
+    """The command line of a script that reads a `mjxgrip run` folder: `RUN_DIR [--out FILE]`.
+
+    Returns:
+      (the folder, its report.json, the run's resolved TaskSpec, the --out file or "").
+    """
+    import argparse  # noqa: PLC0415
+
+    from mjxgrip import config  # noqa: PLC0415
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("run", help="a `mjxgrip run` output folder")
+    ap.add_argument("--out", default="")
+    args = ap.parse_args(argv)
+    run = Path(args.run)
+    report = json.loads((run / "report.json").read_text())
+    return run, report, config.apply_overrides(config.TaskSpec(), report["config"]), args.out

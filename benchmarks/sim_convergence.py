@@ -14,18 +14,15 @@ Usage: python -m benchmarks.sim_convergence RUN_DIR [--out FILE]
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import math
 import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import emit, record
+from benchmarks.common import emit, record, run_folder_args
 from mjxgrip import api, cache, config, geometry, grasp, optimize, scene, vision
 
 # the task's time step, then finer ones with an uncapped solver; the contact model
@@ -47,13 +44,7 @@ def _finger(task: config.TaskSpec, design: dict) -> geometry.FingerParams:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("run", help="a `mjxgrip run` output folder")
-    ap.add_argument("--out", default="")
-    args = ap.parse_args(argv)
-    run = Path(args.run)
-    report = json.loads((run / "report.json").read_text())
-    task = config.apply_overrides(config.TaskSpec(), report["config"])
+    run, report, task, out_file = run_folder_args(argv)
     task = dataclasses.replace(task, engine=dataclasses.replace(task.engine, engine="c"))
     vtask = api._vision_key(task)
     own = cache.load_run_state(run / cache.RUN_FILE, vtask)
@@ -98,7 +89,7 @@ def main(argv=None) -> int:
             r = results[(which, name)]
             r["grid_flags_equal_finest"] = float((flags[name][:g] == finest[:g]).mean())
             r["draw_flags_equal_finest"] = float((flags[name][g:] == finest[g:]).mean())
-            emit(record("sim_convergence", run=str(run), grasps=int(perts.shape[1]), **r), args.out)
+            emit(record("sim_convergence", run=str(run), grasps=int(perts.shape[1]), **r), out_file)
     return 0
 
 

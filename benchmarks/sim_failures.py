@@ -13,9 +13,7 @@ Usage: python -m benchmarks.sim_failures RUN_DIR [--out FILE]
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -23,8 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import emit, record
-from mjxgrip import config, grasp, optimize, scene, workflow
+from benchmarks.common import emit, record, run_folder_args
+from mjxgrip import grasp, optimize, scene, workflow
 
 STEPS = {
     "default": {},
@@ -52,13 +50,7 @@ def _candidates(run: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("run", help="a `mjxgrip run` output folder")
-    ap.add_argument("--out", default="")
-    args = ap.parse_args(argv)
-    run = Path(args.run)
-    report = json.loads((run / "report.json").read_text())
-    task = config.apply_overrides(config.TaskSpec(), report["config"])
+    run, report, task, out_file = run_folder_args(argv)
     unit, aux = _candidates(run)
     force = np.asarray(workflow.unit_to_design(jnp.asarray(unit), task).finger.force)
     fail = aux["sim_failure_rate"]
@@ -72,7 +64,7 @@ def main(argv=None) -> int:
             sim_failure_rate=fail[order].round(4).tolist(),
             alignment_rate=aux["alignment_rate"][order].round(4).tolist(),
         ),
-        args.out,
+        out_file,
     )
     worst = np.argsort(-fail)[:2]
     units = np.concatenate([unit[worst], unit[worst]])
@@ -105,7 +97,7 @@ def main(argv=None) -> int:
                     for k, v in grasp.sim_failure_kinds(sc, t, snaps).items()
                 },
             ),
-            args.out,
+            out_file,
         )
     return 0
 
