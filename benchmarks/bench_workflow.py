@@ -62,20 +62,35 @@ def bench_context(size: str) -> list[dict]:
     ]
 
 
+# JAX's durations of a jit's stages: its trace to a jaxpr, the jaxpr's lowering to MLIR (where
+# MJX-Warp's FFI calls are set up), the XLA compile
+_STAGES = {
+    "/jax/core/compile/jaxpr_trace_duration": "trace",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+    "/jax/core/compile/backend_compile_duration": "compile",
+}
+
+
 @contextlib.contextmanager
 def _watch_compiles(t0: float):
-    """Record every XLA compile in the block (seconds, and when it ended since t0) and every
-    persistent-cache hit, printed as they happen; yields the list of records."""
+    """Record every trace, lowering and XLA compile in the block (seconds, when it ended since
+    t0, on which thread) and every persistent-cache hit, printed as they happen (those of
+    0.3 s or more); yields the list of records."""
+    import threading
+
     from jax import monitoring
 
     seen: list[dict] = []
 
     def on_duration(event, duration, **_):
-        if event == "/jax/core/compile/backend_compile_duration":
-            at = time.perf_counter() - t0
-            seen.append({"compile_s": duration, "at_s": at})
-            if duration >= 0.5:
-                print(f"  [compile {duration:.1f} s, done at {at:.1f} s]", flush=True)
+        stage = _STAGES.get(event)
+        if stage is None:
+            return
+        at = time.perf_counter() - t0
+        thread = threading.current_thread().name
+        seen.append({f"{stage}_s": duration, "at_s": at, "thread": thread})
+        if duration >= 0.3:
+            print(f"  [{stage} {duration:.1f} s, done at {at:.1f} s, {thread}]", flush=True)
 
     def on_event(event, **_):
         if event == "/jax/compilation_cache/cache_hits":
@@ -175,7 +190,13 @@ def bench_workflow(size: str) -> list[dict]:
             runtime_model=rep["vision_state"]["runtime_model"],
             xla_cache=str(xla_cache) if xla_cache else None,
             compile_s_total=sum(c.get("compile_s", 0.0) for c in compiles),
-            compiles=[c for c in compiles if c.get("compile_s", 1.0) >= 0.5],
+            trace_s_total=sum(c.get("trace_s", 0.0) for c in compiles),
+            lower_s_total=sum(c.get("lower_s", 0.0) for c in compiles),
+            compiles=[
+                c
+                for c in compiles
+                if c.get("cache_hit") or max(c.get(f"{s}_s", 0.0) for s in _STAGES.values()) >= 0.3
+            ],
             xla_cache_hits=sum(1 for c in compiles if c.get("cache_hit")),
         )
     ]

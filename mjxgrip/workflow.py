@@ -26,6 +26,7 @@ import json
 import math
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -318,6 +319,12 @@ def _timed(seconds: dict[str, float], name: str):
         seconds[name] = time.perf_counter() - t
 
 
+def _timed_call(seconds: dict[str, float], name: str, fn: Callable[..., Any], *args) -> Any:
+    """`fn(*args)`, timed into seconds[name] (for a call in a thread)."""
+    with _timed(seconds, name):
+        return fn(*args)
+
+
 def _grid_outcomes(task: TaskSpec, design: api.Design, extra: np.ndarray) -> grasp.Outcomes:
     """Host-side outcomes of one design over the grid plus `extra` perturbations (for figures).
 
@@ -333,16 +340,12 @@ def _grid_outcomes(task: TaskSpec, design: api.Design, extra: np.ndarray) -> gra
     return jax.tree_util.tree_map(lambda x: x[0], out)
 
 
-def _fig1(path: Path, task: TaskSpec, design: api.Design, title: str, key: jax.Array) -> dict:
-    """Fig. 1 style: the vision error cloud (as grasp perturbations) on the alignment map.
+def _fig1_data(task: TaskSpec, design: api.Design, key: jax.Array):
+    """Fig. 1's data: `(vision-error perturbations (num, 3), grid + those grasps' outcomes)`.
 
     `key` draws the vision errors: the final evaluation's key, so the plotted grasps are the
-    ones its compensation rate counts."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    ones its compensation rate counts. Pure JAX and C MuJoCo (no MJX): `run` calls it in a
+    thread beside the final evaluation."""
     from mjxgrip import vision
 
     ctx = api.task_context(task)
@@ -353,7 +356,18 @@ def _fig1(path: Path, task: TaskSpec, design: api.Design, title: str, key: jax.A
         lambda k, s: api._vision_perturbations(k, ctx, vision.errors_for_step(ctx.table, s), num)
     )
     vis = np.asarray(draw(key, step))
-    out = _grid_outcomes(task, design, vis)
+    return vis, _grid_outcomes(task, design, vis)
+
+
+def _fig1(path: Path, task: TaskSpec, vis: np.ndarray, out: grasp.Outcomes, title: str) -> dict:
+    """Fig. 1 style: the vision error cloud (as grasp perturbations, `_fig1_data`) on the
+    alignment map at dx = 0."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ctx = api.task_context(task)
     g = ctx.grid.shape[0]
     shape = ctx.grid_shape
     xs, ys, ts = grasp.grid_axes(task.perturb)
@@ -394,13 +408,10 @@ def _fig1(path: Path, task: TaskSpec, design: api.Design, title: str, key: jax.A
     return {"compensation_rate_plotted": float(va.mean())}
 
 
-def _fig3(path: Path, task: TaskSpec, chosen_deg: list[tuple[str, float]]) -> list[dict]:
-    """The paper's Fig. 3 from the vision table: angle-error std and runtime vs quantization."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def _fig3_rows(task: TaskSpec) -> list[dict]:
+    """Fig. 3's rows from the vision table: angle-error std and runtime at 12 rotation steps.
+    Independent of the design (pure JAX): `run` computes them in a thread during the
+    re-selection."""
     from mjxgrip import vision
 
     ctx = api.task_context(task)
@@ -429,6 +440,20 @@ def _fig3(path: Path, task: TaskSpec, chosen_deg: list[tuple[str, float]]) -> li
             strict=True,
         )
     ]
+    return rows
+
+
+def _fig3(path: Path, task: TaskSpec, rows: list[dict], chosen_deg: list[tuple[str, float]]):
+    """The paper's Fig. 3 from `_fig3_rows`: runtime and angle-error std vs quantization, with
+    the `(label, step in degrees)` designs marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mjxgrip import vision
+
+    ctx = api.task_context(task)
     fig, ax = plt.subplots(figsize=(7, 4.5))
     ax.plot(
         [r["num_templates"] for r in rows],
@@ -459,7 +484,6 @@ def _fig3(path: Path, task: TaskSpec, chosen_deg: list[tuple[str, float]]) -> li
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
-    return rows
 
 
 def run(
@@ -569,22 +593,37 @@ def run(
             f"{task.optimize.reselect_draws} fresh vision-error draws...",
             flush=True,
         )
-    # Single device: all draws in one batch, without the grid (half the rollouts); several:
-    # the already sharded evaluation, once per draw.
-    draws = compiled_draws(task) if mesh is None else draws_from_evaluate(evaluate_unit)
-    chosen = reselect(task, draws, res.history, x0)
-    best_unit = res.best_unit if chosen is None else chosen["unit"]
-    t_reselect = time.perf_counter()
-    best = unit_to_design(jnp.asarray(best_unit)[None], task)
-    # Re-evaluate the initial and the final design on generation 0's draw (the initial design
-    # goes through the same unit-space round trip).
-    eval_key = optimize.generation_keys(jax.random.key(task.optimize.seed), 0)[1]
-
-    def metrics(unit) -> api.Metrics:
-        return api.Metrics(**parallel.to_host(evaluate_unit(eval_key, jnp.asarray(unit)[None])[1]))
-
-    final_m, init_m = metrics(best_unit), metrics(x0)
-    t_eval = time.perf_counter()
+    # The figures' host work runs in threads while the device runs the re-selection and the
+    # final evaluation: Fig. 3's table statistics from here, Fig. 1's C MuJoCo rollouts of the
+    # final design once it is picked. Neither traces an MJX program (see run_workflow).
+    figs = ThreadPoolExecutor(2, thread_name_prefix="mjxgrip-figures") if primary else None
+    stage_s: dict[str, float] = {}
+    try:
+        fig3_rows = figs.submit(_timed_call, stage_s, "fig3", _fig3_rows, task) if figs else None
+        # Single device: all draws in one batch, without the grid (half the rollouts);
+        # several: the already sharded evaluation, once per draw.
+        draws = compiled_draws(task) if mesh is None else draws_from_evaluate(evaluate_unit)
+        chosen = reselect(task, draws, res.history, x0)
+        best_unit = res.best_unit if chosen is None else chosen["unit"]
+        t_reselect = time.perf_counter()
+        best = unit_to_design(jnp.asarray(best_unit)[None], task)
+        # The final design on generation 0's draw, the key of the initial evaluation
+        # (run_workflow's, of the same unit-space design), whose metrics are the initial ones.
+        eval_key = optimize.generation_keys(jax.random.key(task.optimize.seed), 0)[1]
+        fig1_data = (
+            figs.submit(_timed_call, stage_s, "fig1", _fig1_data, task, best, eval_key)
+            if figs
+            else None
+        )
+        final_m = api.Metrics(
+            **parallel.to_host(evaluate_unit(eval_key, jnp.asarray(best_unit)[None])[1])
+        )
+        init_m = api.Metrics(**{k: np.asarray(v)[None] for k, v in res.initial["aux"].items()})
+        t_eval = time.perf_counter()
+        fig_inputs = (fig1_data.result(), fig3_rows.result()) if figs else None
+    finally:
+        if figs:
+            figs.shutdown(wait=False, cancel_futures=True)
     target = task.align.target_rate
     init_d, final_d = _metrics_dict(init_m), _metrics_dict(final_m)
     init_design, final_design = _design_dict(init, task), _design_dict(best, task)
@@ -604,8 +643,8 @@ def run(
     can_final = final_rate >= target
 
     fig1 = fig3 = None
-    stage_s: dict[str, float] = {}
-    if primary:  # process 0 writes the files
+    if fig_inputs is not None:  # process 0 writes the files
+        (vis, outcomes), fig3 = fig_inputs
         with _timed(stage_s, "stl"):
             geometry.export_finger_stl(
                 best.finger._replace(**{k: v[0] for k, v in best.finger._asdict().items()}),
@@ -613,19 +652,18 @@ def run(
                 out / "finger_optimized.stl",
                 units="mm",
             )
-        with _timed(stage_s, "fig1"):
+        with _timed(stage_s, "plots"):
             fig1 = _fig1(
                 out / "fig1_overlay.png",
                 task,
-                best,
+                vis,
+                outcomes,
                 f"optimized: step {final_design['theta_step_deg']:.2f} deg, compensation "
                 f"{final_d['compensation_rate']:.1%} (target {target:.0%})",
-                eval_key,
             )
-        with _timed(stage_s, "fig3"):
             steps = [("initial", init_design["theta_step_deg"])]
             steps.append(("optimized", final_design["theta_step_deg"]))
-            fig3 = _fig3(out / "fig3_quantization.png", task, steps)
+            _fig3(out / "fig3_quantization.png", task, fig3, steps)
     lines = [
         "mjxgrip run: joint finger + vision design",
         f"task: part {task.part.kind}, finger cut {task.finger.cut}, target compensation "
@@ -725,7 +763,10 @@ def run(
             "reselection": t_reselect - t_opt,
             "final_evaluation": t_eval - t_reselect,
             "figures_and_report": time.perf_counter() - t_eval,
-            # its parts: the STL export, Fig. 1 (C MuJoCo rollouts of the final design), Fig. 3
+            # its parts: the STL export and the plots, after the final evaluation; Fig. 1's
+            # data (C MuJoCo rollouts of the final design) and Fig. 3's (the vision table's
+            # statistics), computed in threads beside the re-selection and the final
+            # evaluation (their seconds overlap those stages)
             **{f"figures_{k}": v for k, v in stage_s.items()},
         },
         "config": task_to_dict(task),

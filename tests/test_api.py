@@ -229,6 +229,16 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     assert rep["decision"]["can_compensate_final"] == (
         rep["final"]["compensation_rate_pooled"] >= t.align.target_rate
     )
+    # the initial metrics are the optimizer's initial evaluation (same key, same design)
+    assert rep["initial"]["metrics"]["compensation_rate"] == pytest.approx(
+        opt["initial"]["aux"]["compensation_rate"], abs=1e-7
+    )
+    # Fig. 3's rows (computed in a thread during the re-selection) are the vision table's, at
+    # rising rotation steps with falling template counts
+    rows = rep["fig3_quantization"]
+    assert len(rows) == 12 and all(r["runtime_ms"] > 0 for r in rows)
+    assert np.all(np.diff([r["num_templates"] for r in rows]) <= 0)
+    assert {"figures_fig1", "figures_fig3", "figures_plots"} <= set(rep["timing_s"])
     # Fig. 1 plots the final evaluation's own vision draws (same engine here: the same rate)
     assert rep["fig1"]["compensation_rate_plotted"] == pytest.approx(
         rep["final"]["metrics"]["compensation_rate"], abs=1e-6
