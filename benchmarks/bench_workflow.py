@@ -15,6 +15,7 @@ import dataclasses
 import json
 import logging
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -105,6 +106,26 @@ def _watch_compiles(t0: float):
         monitoring.unregister_event_listener(on_event)
 
 
+class _Stamped:
+    """A text stream that starts each line with the seconds since t0 (Warp's module loads and
+    the compile records then show when they happened)."""
+
+    def __init__(self, stream, t0: float):
+        self._stream, self._t0, self._bol = stream, t0, True
+
+    def write(self, text: str) -> int:
+        out = []
+        for piece in text.splitlines(keepends=True):
+            if self._bol:
+                out.append(f"[{time.perf_counter() - self._t0:7.2f}] ")
+            out.append(piece)
+            self._bol = piece.endswith("\n")
+        return self._stream.write("".join(out))
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
 def bench_workflow(size: str) -> list[dict]:
     # the task preparation's parts (vision table, runtime model) are logged at INFO
     logging.basicConfig(format="%(name)s: %(message)s")
@@ -135,7 +156,8 @@ def bench_workflow(size: str) -> list[dict]:
         last[0] = now
 
     keep = os.environ.get("MJXGRIP_BENCH_REPORT")  # keep the report folder there
-    with tempfile.TemporaryDirectory() as tmp, _watch_compiles(t0) as compiles:
+    stamped = contextlib.redirect_stdout(_Stamped(sys.stdout, t0))
+    with tempfile.TemporaryDirectory() as tmp, _watch_compiles(t0) as compiles, stamped:
         folder = Path(keep or tmp)
         rep = workflow.run(
             task,
