@@ -210,6 +210,7 @@ def _phase_ends(task: TaskSpec) -> tuple[int, int, int]:
 # pool's included).
 _c_sinks: list[list[str]] = []
 _c_lock = threading.Lock()
+_rollout_lock = threading.Lock()
 _c_previous: list[Any] = []
 # A blow-up: C MuJoCo resets that rollout to the model's initial state and goes on, so its final
 # time is short and `classify` reports it as Status.SIM_FAILURE.
@@ -322,7 +323,10 @@ def simulate_c(
     out = np.empty((total, 3, m0.nq))
     qvel = np.empty((total, m0.nv))
     times = np.empty(total)
-    with c_warnings() as messages:
+    # one simulate_c at a time: `mujoco.rollout`'s persistent thread pool is shared by the
+    # process and crashed when two threads rolled out at once (the workflow's Fig. 1 beside
+    # the C engine's final evaluation); the warnings collected are then this call's own
+    with _rollout_lock, c_warnings() as messages:
         for start in range(0, total, chunk):
             stop = min(total, start + chunk)
             mlist = [models[i // num_perts] for i in range(start, stop)]

@@ -136,6 +136,29 @@ def test_c_engine_is_deterministic(sc, task):
         np.testing.assert_array_equal(x, y)
 
 
+def test_c_engine_from_two_threads_at_once_gives_the_serial_results(sc, task):
+    """`simulate_c` called from two threads at once (the workflow rolls Fig. 1 out beside the
+    C engine's final evaluation): mujoco.rollout's shared thread pool crashed the process
+    before the calls were serialized; each call gets the rollouts it gets alone."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    perts = [
+        np.asarray(grasp.sample_perturbations(jax.random.key(s), task.perturb, 6)) for s in (4, 5)
+    ]
+    flat = _params(task, cutdepth_mm=0.0)
+    alone = [grasp.simulate_c(sc, task, _params(task), perts[0])]
+    alone.append(grasp.simulate_c(sc, task, flat, perts[1]))
+    with ThreadPoolExecutor(2) as pool:
+        runs = [
+            pool.submit(grasp.simulate_c, sc, task, _params(task), perts[0], chunk=2),
+            pool.submit(grasp.simulate_c, sc, task, flat, perts[1], chunk=2),
+        ]
+        both = [r.result() for r in runs]
+    for a, b in zip(alone, both, strict=True):
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x, y)
+
+
 def test_design_patched_into_c_model_rolls_out_as_if_compiled(task):
     """A design far from the nominal one (a deep, wide V set into a flat finger's scene)
     simulates exactly like the same design compiled from its MJCF. The compiler's per-body
