@@ -241,6 +241,8 @@ def _prune(folder: Path) -> None:
 # (the least recently written files go first).
 XLA_SUBDIR = "xla"
 XLA_MAX_BYTES = 4 << 30
+# compiles shorter than this are not worth a cache file (JAX's own default is 1 s)
+XLA_MIN_COMPILE_S = 0.1
 
 
 def enable_compilation_cache() -> Path | None:
@@ -265,6 +267,10 @@ def enable_compilation_cache() -> Path | None:
         return None
     _prune_bytes(path, XLA_MAX_BYTES)
     jax.config.update("jax_compilation_cache_dir", str(path))
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
+        # JAX keeps only compiles of 1 s or more; a run's many small ones (the figures', the
+        # host-side jits') add up to seconds, so keep every compile of 0.1 s or more
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", XLA_MIN_COMPILE_S)
     return path
 
 

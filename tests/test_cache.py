@@ -125,6 +125,7 @@ def test_compilation_cache_folder_and_its_size(tmp_path, monkeypatch):
     import jax
 
     before = jax.config.jax_compilation_cache_dir
+    min_s = jax.config.jax_persistent_cache_min_compile_time_secs
     try:
         monkeypatch.setenv("MJXGRIP_CACHE_DIR", "off")
         assert cache.enable_compilation_cache() is None
@@ -139,7 +140,10 @@ def test_compilation_cache_folder_and_its_size(tmp_path, monkeypatch):
         assert cache.enable_compilation_cache() == xla
         assert jax.config.jax_compilation_cache_dir == str(xla)
         assert sorted(p.name for p in xla.iterdir()) == ["entry1", "entry2"]
+        # the run's small compiles are kept too (JAX's default keeps those of 1 s or more)
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == cache.XLA_MIN_COMPILE_S
         jax.config.update("jax_compilation_cache_dir", str(tmp_path / "mine"))
         assert cache.enable_compilation_cache() == tmp_path / "mine"
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_s)
