@@ -846,12 +846,17 @@ def _compile_ahead(pool: ThreadPoolExecutor, fn: Any, args: tuple) -> Future | N
     return pool.submit(lower(*args).compile)
 
 
+def _ahead_failed(err: BaseException) -> None:
+    """Log a failed trace or compile ahead: the later call compiles again (and raises)."""
+    log.warning("compiling ahead failed (%s); compiling again where it is used", err)
+
+
 def _trace_ahead(fn: Callable[[], Any]) -> Any:
     """`fn()` (a trace, returning what to compile ahead), or None after logging its failure."""
     try:
         return fn()
-    except Exception as e:  # the later call traces again and raises
-        log.warning("compiling ahead failed (%s); compiling again where it is used", e)
+    except Exception as e:
+        _ahead_failed(e)
         return None
 
 
@@ -1026,7 +1031,7 @@ def run_workflow(
                     on_generation(gen, record)
         for f in during:
             if (err := f.exception()) is not None:
-                log.warning("compiling ahead failed (%s); compiling again where it is used", err)
+                _ahead_failed(err)
     finally:
         # an unused compile (the initial design compensated) finishes in the background
         pool.shutdown(wait=False, cancel_futures=True)
