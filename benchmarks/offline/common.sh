@@ -1,0 +1,35 @@
+# Sourced by the scripts here, on an offline GPU machine, from the repository root (see
+# README.md): installs mujoco, mujoco-mjx, trimesh, evosax and Warp into /tmp from local files,
+# and defines `bench TAG LIMIT`, one run of the default task's workflow benchmark.
+set -u
+S0=$(date +%s)
+el() { echo $(( $(date +%s) - S0 )); }
+: "${OUT:=$PWD/out}"; mkdir -p "$OUT"
+export PYTHONPATH=/tmp/site:/tmp/warpsite:$PWD
+export WARP_CACHE_PATH=/tmp/wc MJXGRIP_CACHE_DIR=${MJXGRIP_CACHE_DIR:-/tmp/mjc} PYTHONFAULTHANDLER=1
+# mjxgrip.kernels is the top-level kernels/ folder (pyproject's package-dir); from the tree:
+[ -e mjxgrip/kernels ] || ln -s ../kernels mjxgrip/kernels
+setup() {
+  if [ -f /tmp/setup.ok ]; then echo "setup: already done"; return 0; fi
+  mkdir -p /tmp/wp /tmp/whl /tmp/warpsite
+  if [ -d .g2 ]; then cp .g2/part_* /tmp/wp/ && cp .g2/*.whl /tmp/whl/; fi
+  ls /tmp/wp
+  [ "$(ls /tmp/wp | wc -l)" = 4 ] || { echo "setup: Warp parts missing (machine replaced?)"; return 1; }
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+    --target /tmp/site /tmp/whl/*.whl 2>&1 | grep -v WARNING
+  cat /tmp/wp/part_* | xz -d | tar -x -C /tmp/warpsite || return 1
+  python3 -c "import mujoco, mujoco.mjx, warp, evosax, trimesh, mjxgrip; print('setup ok', mujoco.__version__, warp.__version__)" || return 1
+  touch /tmp/setup.ok; echo "setup done at $(el) s"
+}
+# bench TAG LIMIT: the default task's workflow benchmark, log and records under $OUT
+bench() {
+  local tag=$1 lim=$2
+  echo "== $tag (limit ${lim} s) at $(el) s, $(date -u +%H:%M:%S)"
+  MJXGRIP_BENCH_REPORT=$OUT/${tag}_report timeout -k 5 "$lim" python3 -u -m benchmarks.run \
+    -f workflow_default --size full --out "$OUT/$tag.jsonl" > "$OUT/$tag.log" 2>&1
+  local rc=$?
+  echo "rc=$rc at $(el) s"
+  grep -E "wall|total|generation 1 |answer|YES|NO" "$OUT/$tag.log" | tail -6
+  tail -4 "$OUT/$tag.log"
+  return $rc
+}
