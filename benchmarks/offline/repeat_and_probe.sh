@@ -4,5 +4,5 @@ setup || exit 1
 bench repeat2 ${RLIM:-230}
 left=$(( ${TOTAL:-560} - $(el) - 5 ))
 echo "== probe (limit $left s) at $(el) s"
-MJXGRIP_CACHE_DIR=/tmp/mjc timeout -k 5 $left python3 -u benchmarks/offline/probe_compile.py > $OUT/probe.log 2>&1
-echo "rc=$? at $(el) s"; cat $OUT/probe.log | grep -v "^W0\|^I0" | tail -20
+timeout -k 5 $left python3 -u benchmarks/offline/probe_compile.py > $OUT/probe.log 2>&1
+echo "rc=$? at $(el) s"; grep -v "^W0\|^I0" "$OUT/probe.log" | tail -20

@@ -1,6 +1,6 @@
 # setup, a 1-generation warm-up (fills every cache), then the repeat run (the bar)
 source benchmarks/offline/common.sh
-nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; git log --oneline -1 2>/dev/null
+git log --oneline -1 2>/dev/null
 setup || exit 1
 TOTAL=${TOTAL:-560}; WLIM1=${WLIM1:-220}
 MJXGRIP_BENCH_GENERATIONS=1 bench warm1 "$WLIM1"
