@@ -4,6 +4,8 @@
 set -u
 S0=$(date +%s)
 el() { echo $(( $(date +%s) - S0 )); }
+# left_of TOTAL: the seconds left of a TOTAL-second call, less a 5 s margin for the transfer
+left_of() { echo $(( $1 - $(el) - 5 )); }
 : "${OUT:=$PWD/out}"; mkdir -p "$OUT"
 export PYTHONPATH=/tmp/site:/tmp/warpsite:$PWD
 export WARP_CACHE_PATH=/tmp/wc MJXGRIP_CACHE_DIR=${MJXGRIP_CACHE_DIR:-/tmp/mjc} PYTHONFAULTHANDLER=1
