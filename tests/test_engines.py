@@ -57,6 +57,24 @@ def _designs(task, cutdepths_mm):
 PERTS = np.array([[0, 0, 0], [0, 2e-3, 0]], np.float32)
 
 
+def _determined(depths_mm, perts=PERTS):
+    """(D, P) mask of the rollouts whose in-hand pose the physics determines: all but the flat
+    finger's off-centre grasps. Squeezed between flat jaws, the lever's round end has no restoring
+    torque (geometry.py), so its yaw there is set by rounding, and the yaw carries the part's
+    position with it. Measured for the flat finger at the 2 mm offset (AMD EPYC, AVX2): MJX 0.88 deg
+    with 2 grasps per design and 0.53 deg with 4, the flat-world layout -0.03 and 0.54 deg, C MuJoCo
+    0.001 deg; what is determined there is that the part is held and stays off centre."""
+    flat = np.asarray(depths_mm) == 0.0
+    off_centre = np.any(np.asarray(perts) != 0.0, axis=-1)
+    return ~(flat[:, None] & off_centre[None, :])
+
+
+def _pose_err(a, b, mask):
+    """Max |in-hand pose difference| over the masked rollouts: (xy in m, theta in rad)."""
+    err = np.abs(np.asarray(a.in_hand) - np.asarray(b.in_hand))[mask]
+    return err[:, :2].max(), err[:, 2].max()
+
+
 def test_four_designs_one_compile_and_deterministic(short_task, compiled):
     sc, fn, traces = compiled
     a = _designs(short_task, [4.5, 3.0, 0.0, 2.0])
@@ -81,7 +99,8 @@ def test_mjx_matches_c_on_short_schedule(short_task, compiled):
     # Well-posed designs (the boss seats on the groove walls, or the finger is flat); a 2-3 mm
     # groove leaves the R5 boss balanced on the mouth edges, where the two engines' different
     # box-mesh collision codes legitimately part ways.
-    params = _designs(short_task, [4.5, 4.0, 0.0, 5.0])
+    depths = [4.5, 4.0, 0.0, 5.0]
+    params = _designs(short_task, depths)
     m = fn(params, PERTS)
     c = grasp.simulate_c(sc, short_task, jax.tree_util.tree_map(np.asarray, params), PERTS)
     om = grasp.classify(sc, short_task, m, params.stroke)
@@ -92,9 +111,13 @@ def test_mjx_matches_c_on_short_schedule(short_task, compiled):
     held = lambda o: np.isin(np.asarray(o.status), [grasp.Status.SUCCESS, grasp.Status.SLIPPED])  # noqa: E731
     np.testing.assert_array_equal(held(om), held(oc))
     assert held(oc).all()
-    # Same in-hand pose within the alignment tolerances' scale.
-    err = np.abs(np.asarray(om.in_hand) - np.asarray(oc.in_hand))
-    assert err[..., :2].max() < 0.3e-3 and err[..., 2].max() < 1 * DEG
+    # Same in-hand pose within the alignment tolerances' scale where the physics sets it; the
+    # flat finger keeps the 2 mm offset in both engines.
+    mask = _determined(depths)
+    err_xy, err_theta = _pose_err(om, oc, mask)
+    assert err_xy < 0.3e-3 and err_theta < 1 * DEG
+    for o in (om, oc):
+        assert np.all(np.abs(np.asarray(o.in_hand)[~mask][:, 1]) > 1.5e-3)
 
 
 def test_flatten_worlds_pairs_each_world_with_its_design(short_task):
@@ -122,19 +145,20 @@ def test_flat_world_rollouts_equal_designs_x_perturbations(short_task, compiled)
     design: same rollouts as the nested designs x perturbations vmap."""
     sc, fn, _ = compiled
     _, flat_fn, _ = _compile(short_task, flat_worlds=True)
-    params = _designs(short_task, [4.5, 4.0, 0.0, 5.0])  # well-posed, as in the C comparison
+    depths = [4.5, 4.0, 0.0, 5.0]  # well-posed, as in the C comparison
+    params = _designs(short_task, depths)
     nested, flat = fn(params, PERTS), flat_fn(params, PERTS)
     for x, y in zip(nested, flat, strict=True):
         assert np.asarray(y).shape == np.asarray(x).shape
-    # The two layouts order the float operations differently, and the part balanced on the flat
-    # finger (design 2) amplifies that: the same held rollouts and in-hand poses to 0.1 mm /
-    # 0.2 deg, not bit-equal states (a 20 ms hold cannot tell a slip from settling).
+    # The two layouts order the float operations differently: the same held rollouts and
+    # in-hand poses to 0.1 mm / 0.2 deg where the physics sets the pose (`_determined`), not
+    # bit-equal states (a 20 ms hold cannot tell a slip from settling).
     on, of = (grasp.classify(sc, short_task, s, params.stroke) for s in (nested, flat))
     held = lambda o: np.isin(np.asarray(o.status), [grasp.Status.SUCCESS, grasp.Status.SLIPPED])  # noqa: E731
     np.testing.assert_array_equal(held(of), held(on))
     assert held(of).all()
-    err = np.abs(np.asarray(of.in_hand) - np.asarray(on.in_hand))
-    assert err[..., :2].max() < 0.1e-3 and err[..., 2].max() < 0.2 * DEG
+    err_xy, err_theta = _pose_err(of, on, _determined(depths))
+    assert err_xy < 0.1e-3 and err_theta < 0.2 * DEG
     # The designs really differ at the 2 mm lateral offset (deep groove centres, flat does not),
     # so a world paired with the wrong design would show here.
     y_flat = np.asarray(of.in_hand)[:, 1, 1]
@@ -180,8 +204,8 @@ def test_chunked_design_batches_equal_one_call(short_task, compiled):
     oc, ow = (grasp.classify(sc, short_task, s, params.stroke) for s in (chunked, whole))
     assert np.asarray(oc.status).shape == (5, 2)
     np.testing.assert_array_equal(np.asarray(oc.status), np.asarray(ow.status))
-    err = np.abs(np.asarray(oc.in_hand) - np.asarray(ow.in_hand))
-    assert err[..., :2].max() < 0.1e-3 and err[..., 2].max() < 0.2 * DEG
+    err_xy, err_theta = _pose_err(oc, ow, _determined(depths))
+    assert err_xy < 0.1e-3 and err_theta < 0.2 * DEG
     # the designs differ at the 2 mm offset (a deep groove centres, the flat finger does not),
     # so a design paired with another chunk's rollouts would show here
     y = np.asarray(oc.in_hand)[:, 1, 1]
