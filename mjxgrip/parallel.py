@@ -19,9 +19,9 @@ Same numbers. Rows never interact, so a row's result does not depend on the devi
 position or its neighbours (tested bit for bit, MJX rollouts included). Against the unsharded
 function: bit-identical for the geometry and pure-JAX functions tested, but XLA compiles every
 program (batch size, mesh, fusion with the caller's code) with its own rounding, so float32
-results may differ in the last bit; the grasp contact dynamics amplify that (measured on CPU:
-mm of final part position between 2 and 4 designs on ONE device), so compare MJX runs only at
-one per-device batch and mesh.
+results may differ in the last bit (a matmul's too: XLA picks its CPU dot kernel by shape); the
+grasp contact dynamics amplify that (measured on CPU: mm of final part position between 2 and 4
+designs on ONE device), so compare MJX runs only at one per-device batch and mesh.
 
 Padding. A batch of D rows on n devices is padded to ceil(D / n) * n rows by repeating the LAST
 row (a valid design, so the padded rows run the same finite physics instead of, say, a

@@ -89,8 +89,11 @@ def child_four_devices() -> dict:
     from mjxgrip import config, geometry, optimize, parallel
 
     out: dict = {"num_devices": len(jax.devices())}
-    params = jax.random.normal(jax.random.key(0), (6, 5))
-    shared = jax.random.normal(jax.random.key(1), (5, 3))
+    # Eighths in [-2, 2]: the toy's matmul is then exact in float32 whatever the summation order.
+    # XLA picks its CPU dot kernel by shape, and with random normals a 3-row and a 6-row product
+    # of the same rows differed by 1 ulp (AMD EPYC, AVX2), which says nothing about sharding.
+    params = jax.random.randint(jax.random.key(0), (6, 5), -16, 17).astype(jnp.float32) / 8
+    shared = jax.random.randint(jax.random.key(1), (5, 3), -16, 17).astype(jnp.float32) / 8
     ref = jax.jit(_toy)(params, shared)
     out["toy_steps"] = np.asarray(ref["steps"]).tolist()
     p0 = geometry.FingerParams.from_spec(config.FingerSpec())
