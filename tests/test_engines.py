@@ -26,7 +26,16 @@ def short_task():
     return config.TaskSpec(sim=sim)
 
 
-def _compile(task, **kwargs):
+# The shared compile's batch: 5 designs x 2 grasps with at most 6 worlds per call run as two
+# chunks of 3 designs, the second padded with a copy of the last design.
+MAX_WORLDS = 6
+
+
+def _compile(task, *, flat_worlds=False):
+    """The jitted rollout of a design batch and a trace counter: the library's
+    `simulate_designs_mjx` (chunks of whole designs, each a designs x perturbations vmap, as
+    impl="jax" runs it), or with flat_worlds=True one unchunked vmap over D x P flat worlds (the
+    layout MuJoCo Warp runs)."""
     from mujoco import mjx
 
     sc = scene.build_scene(task)
@@ -35,8 +44,12 @@ def _compile(task, **kwargs):
 
     def run(params, perts):
         traces.append(1)  # runs once per trace
-        bm, axes = scene.apply_designs_mjx(mx, sc, params)
-        return grasp.simulate_mjx(bm, axes, sc, task, perts, **kwargs)
+        if flat_worlds:
+            bm, axes = scene.apply_designs_mjx(mx, sc, params)
+            return grasp.simulate_mjx(bm, axes, sc, task, perts, flat_worlds=True)
+        return grasp.simulate_designs_mjx(
+            mx, sc, task, params, perts, impl="jax", max_worlds=MAX_WORLDS
+        )
 
     return sc, jax.jit(run), traces
 
@@ -61,9 +74,10 @@ def _determined(depths_mm, perts=PERTS):
     """(D, P) mask of the rollouts whose in-hand pose the physics determines: all but the flat
     finger's off-centre grasps. Squeezed between flat jaws, the lever's round end has no restoring
     torque (geometry.py), so its yaw there is set by rounding, and the yaw carries the part's
-    position with it. Measured for the flat finger at the 2 mm offset (AMD EPYC, AVX2): MJX 0.88 deg
-    with 2 grasps per design and 0.53 deg with 4, the flat-world layout -0.03 and 0.54 deg, C MuJoCo
-    0.001 deg; what is determined there is that the part is held and stays off centre."""
+    position with it. Measured for the flat finger at the 2 mm offset (AMD EPYC, AVX2): MJX's
+    designs x perturbations vmap of 4 designs 0.88 deg with 2 grasps per design and 0.53 deg with
+    4, the flat-world layout -0.03 and 0.54 deg, C MuJoCo 0.001 deg; what is determined there is
+    that the part is held and stays off centre."""
     flat = np.asarray(depths_mm) == 0.0
     off_centre = np.any(np.asarray(perts) != 0.0, axis=-1)
     return ~(flat[:, None] & off_centre[None, :])
@@ -75,17 +89,18 @@ def _pose_err(a, b, mask):
     return err[:, :2].max(), err[:, 2].max()
 
 
-def test_four_designs_one_compile_and_deterministic(short_task, compiled):
+def test_design_batches_one_compile_and_deterministic(short_task, compiled):
     sc, fn, traces = compiled
-    a = _designs(short_task, [4.5, 3.0, 0.0, 2.0])
-    b = _designs(short_task, [4.0, 1.0, 2.5, 3.5])
+    assert grasp.designs_per_call(5, len(PERTS), MAX_WORLDS) == 3  # two chunks, one padded
+    a = _designs(short_task, [4.5, 3.0, 0.0, 2.0, 5.0])
+    b = _designs(short_task, [4.0, 1.0, 2.5, 3.5, 0.0])
     out_a = jax.block_until_ready(fn(a, PERTS))
     out_b = fn(b, PERTS)
     out_a2 = fn(a, PERTS)
-    assert len(traces) == 1  # a new batch of 4 designs reuses the compiled rollout
+    assert len(traces) == 1  # a new batch of 5 designs reuses the compiled rollout
     for x, y in zip(out_a, out_a2, strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    assert np.asarray(out_a.qpos_hold).shape == (4, 2, sc.model.nq)
+    assert np.asarray(out_a.qpos_hold).shape == (5, 2, sc.model.nq)
     assert np.all(np.isfinite(np.asarray(out_a.qpos_hold)))
     # Designs differ in their physics: the lateral offset is corrected by deep grooves only.
     a_ = sc.part_qpos_adr + 1
@@ -94,30 +109,42 @@ def test_four_designs_one_compile_and_deterministic(short_task, compiled):
     assert not np.array_equal(np.asarray(out_a.qpos_hold), np.asarray(out_b.qpos_hold))
 
 
+def _held(o):
+    """Held = success or still settling: a 20 ms hold is too short to tell a slip from settling,
+    so exact classes are not compared on the short schedule (the slow grid test compares
+    aligned flags over a full schedule)."""
+    return np.isin(np.asarray(o.status), [grasp.Status.SUCCESS, grasp.Status.SLIPPED])
+
+
+# Well-posed designs (the boss seats on the groove walls, or the finger is flat); a 2-3 mm groove
+# leaves the R5 boss balanced on the mouth edges, where the two engines' different box-mesh
+# collision codes legitimately part ways. The last two straddle the chunk boundary: a deep groove
+# centres the 2 mm offset and the flat finger keeps it, so a design paired with another design's
+# rollouts shows.
+WELL_POSED_MM = [4.5, 4.0, 0.0, 5.0, 0.0]
+
+
+def _assert_designs_differ_at_the_offset(o):
+    y = np.asarray(o.in_hand)[:, 1, 1]
+    assert abs(y[0]) < 0.5e-3 and abs(y[1]) < 0.5e-3 and abs(y[3]) < 0.5e-3
+    assert abs(y[2]) > 1.5e-3 and abs(y[4]) > 1.5e-3
+
+
 def test_mjx_matches_c_on_short_schedule(short_task, compiled):
     sc, fn, _ = compiled
-    # Well-posed designs (the boss seats on the groove walls, or the finger is flat); a 2-3 mm
-    # groove leaves the R5 boss balanced on the mouth edges, where the two engines' different
-    # box-mesh collision codes legitimately part ways.
-    depths = [4.5, 4.0, 0.0, 5.0]
-    params = _designs(short_task, depths)
+    params = _designs(short_task, WELL_POSED_MM)
     m = fn(params, PERTS)
     c = grasp.simulate_c(sc, short_task, jax.tree_util.tree_map(np.asarray, params), PERTS)
     om = grasp.classify(sc, short_task, m, params.stroke)
     oc = grasp.classify(sc, short_task, c, np.asarray(params.stroke))
-    # Both engines lift the part in the same rollouts (held = success or still settling: a 20 ms
-    # hold is too short to tell a slip from settling, so exact classes are not compared here;
-    # the slow grid test compares aligned flags over a full schedule).
-    held = lambda o: np.isin(np.asarray(o.status), [grasp.Status.SUCCESS, grasp.Status.SLIPPED])  # noqa: E731
-    np.testing.assert_array_equal(held(om), held(oc))
-    assert held(oc).all()
-    # Same in-hand pose within the alignment tolerances' scale where the physics sets it; the
-    # flat finger keeps the 2 mm offset in both engines.
-    mask = _determined(depths)
-    err_xy, err_theta = _pose_err(om, oc, mask)
+    # Both engines lift the part in the same rollouts.
+    np.testing.assert_array_equal(_held(om), _held(oc))
+    assert _held(oc).all()
+    # Same in-hand pose within the alignment tolerances' scale where the physics sets it.
+    err_xy, err_theta = _pose_err(om, oc, _determined(WELL_POSED_MM))
     assert err_xy < 0.3e-3 and err_theta < 1 * DEG
     for o in (om, oc):
-        assert np.all(np.abs(np.asarray(o.in_hand)[~mask][:, 1]) > 1.5e-3)
+        _assert_designs_differ_at_the_offset(o)
 
 
 def test_flatten_worlds_pairs_each_world_with_its_design(short_task):
@@ -140,31 +167,6 @@ def test_flatten_worlds_pairs_each_world_with_its_design(short_task):
         grasp.flatten_worlds(bm, axes, perts[:2])
 
 
-def test_flat_world_rollouts_equal_designs_x_perturbations(short_task, compiled):
-    """The one-vmap flat layout (what MuJoCo Warp runs) simulates each world with its own
-    design: same rollouts as the nested designs x perturbations vmap."""
-    sc, fn, _ = compiled
-    _, flat_fn, _ = _compile(short_task, flat_worlds=True)
-    depths = [4.5, 4.0, 0.0, 5.0]  # well-posed, as in the C comparison
-    params = _designs(short_task, depths)
-    nested, flat = fn(params, PERTS), flat_fn(params, PERTS)
-    for x, y in zip(nested, flat, strict=True):
-        assert np.asarray(y).shape == np.asarray(x).shape
-    # The two layouts order the float operations differently: the same held rollouts and
-    # in-hand poses to 0.1 mm / 0.2 deg where the physics sets the pose (`_determined`), not
-    # bit-equal states (a 20 ms hold cannot tell a slip from settling).
-    on, of = (grasp.classify(sc, short_task, s, params.stroke) for s in (nested, flat))
-    held = lambda o: np.isin(np.asarray(o.status), [grasp.Status.SUCCESS, grasp.Status.SLIPPED])  # noqa: E731
-    np.testing.assert_array_equal(held(of), held(on))
-    assert held(of).all()
-    err_xy, err_theta = _pose_err(of, on, _determined(depths))
-    assert err_xy < 0.1e-3 and err_theta < 0.2 * DEG
-    # The designs really differ at the 2 mm lateral offset (deep groove centres, flat does not),
-    # so a world paired with the wrong design would show here.
-    y_flat = np.asarray(of.in_hand)[:, 1, 1]
-    assert abs(y_flat[0]) < 0.5e-3 and abs(y_flat[2]) > 1.5e-3
-
-
 def test_designs_per_call_chunks_whole_designs():
     assert grasp.designs_per_call(32, 1024, 0) == 32  # no limit
     assert grasp.designs_per_call(32, 1024, 32768) == 32  # fits
@@ -183,34 +185,27 @@ def test_designs_per_call_chunks_whole_designs():
             assert calls * per - d < calls  # padding below one design per call
 
 
-def test_chunked_design_batches_equal_one_call(short_task, compiled):
-    """`engine.max_worlds` splits a design batch into sequential chunks (the last one padded):
-    each design gets the same rollouts as in one call, in the right order."""
-    from mujoco import mjx
-
+def test_flat_worlds_equal_chunked_designs_x_perturbations(short_task, compiled):
+    """Two layouts of the same rollouts: one vmap over D x P flat worlds in one call (what MuJoCo
+    Warp runs) and `simulate_designs_mjx`'s sequential chunks of whole designs, each a designs x
+    perturbations vmap (`engine.max_worlds`; the last chunk padded). Each world runs its own
+    design, and each design gets its own rollouts, in order."""
     sc, fn, _ = compiled
-    depths = [4.5, 4.0, 0.0, 5.0, 0.0]
-    params = _designs(short_task, depths)
-    mx = mjx.put_model(sc.model)
-    # 5 designs x 2 grasps with at most 6 worlds per call: two chunks of 3 designs, the second
-    # padded with a copy of design 4
-    assert grasp.designs_per_call(5, 2, 6) == 3
-    chunked = jax.jit(
-        lambda p, q: grasp.simulate_designs_mjx(mx, sc, short_task, p, q, impl="jax", max_worlds=6)
-    )(params, PERTS)
-    # the reference: the shared 4-design compile; design 4 is design 2 again (the flat finger)
-    whole = fn(_designs(short_task, depths[:4]), PERTS)
-    whole = jax.tree_util.tree_map(lambda x: np.asarray(x)[[0, 1, 2, 3, 2]], whole)
-    oc, ow = (grasp.classify(sc, short_task, s, params.stroke) for s in (chunked, whole))
+    _, flat_fn, _ = _compile(short_task, flat_worlds=True)
+    params = _designs(short_task, WELL_POSED_MM)
+    chunked, flat = fn(params, PERTS), flat_fn(params, PERTS)
+    for x, y in zip(chunked, flat, strict=True):
+        assert np.asarray(y).shape == np.asarray(x).shape
+    oc, of = (grasp.classify(sc, short_task, s, params.stroke) for s in (chunked, flat))
     assert np.asarray(oc.status).shape == (5, 2)
-    np.testing.assert_array_equal(np.asarray(oc.status), np.asarray(ow.status))
-    err_xy, err_theta = _pose_err(oc, ow, _determined(depths))
+    np.testing.assert_array_equal(_held(of), _held(oc))
+    assert _held(of).all()
+    # The layouts order the float operations differently: the same in-hand poses to 0.1 mm /
+    # 0.2 deg where the physics sets the pose (`_determined`), not bit-equal states.
+    err_xy, err_theta = _pose_err(of, oc, _determined(WELL_POSED_MM))
     assert err_xy < 0.1e-3 and err_theta < 0.2 * DEG
-    # the designs differ at the 2 mm offset (a deep groove centres, the flat finger does not),
-    # so a design paired with another chunk's rollouts would show here
-    y = np.asarray(oc.in_hand)[:, 1, 1]
-    assert abs(y[0]) < 0.5e-3 and abs(y[2]) > 1.5e-3 and abs(y[3]) < 0.5e-3
-    assert abs(y[4]) > 1.5e-3
+    for o in (oc, of):
+        _assert_designs_differ_at_the_offset(o)
 
 
 def _warp_ready() -> bool:
