@@ -118,9 +118,9 @@ def _held(o):
 
 # Well-posed designs (the boss seats on the groove walls, or the finger is flat); a 2-3 mm groove
 # leaves the R5 boss balanced on the mouth edges, where the two engines' different box-mesh
-# collision codes legitimately part ways. The last two straddle the chunk boundary: a deep groove
-# centres the 2 mm offset and the flat finger keeps it, so a design paired with another design's
-# rollouts shows.
+# collision codes legitimately part ways. A deep groove centres the 2 mm offset and the flat finger
+# keeps it, and the two kinds alternate across the chunks (designs 0-2 | 3-4 and the padding), so
+# a design paired with another design's rollouts shows.
 WELL_POSED_MM = [4.5, 4.0, 0.0, 5.0, 0.0]
 
 
