@@ -83,12 +83,6 @@ def _determined(depths_mm, perts=PERTS):
     return ~(flat[:, None] & off_centre[None, :])
 
 
-def _pose_err(a, b, mask):
-    """Max |in-hand pose difference| over the masked rollouts: (xy in m, theta in rad)."""
-    err = np.abs(np.asarray(a.in_hand) - np.asarray(b.in_hand))[mask]
-    return err[:, :2].max(), err[:, 2].max()
-
-
 def test_design_batches_one_compile_and_deterministic(short_task, compiled):
     sc, fn, traces = compiled
     assert grasp.designs_per_call(5, len(PERTS), MAX_WORLDS) == 3  # two chunks, one padded
@@ -124,10 +118,18 @@ def _held(o):
 WELL_POSED_MM = [4.5, 4.0, 0.0, 5.0, 0.0]
 
 
-def _assert_designs_differ_at_the_offset(o):
-    y = np.asarray(o.in_hand)[:, 1, 1]
-    assert abs(y[0]) < 0.5e-3 and abs(y[1]) < 0.5e-3 and abs(y[3]) < 0.5e-3
-    assert abs(y[2]) > 1.5e-3 and abs(y[4]) > 1.5e-3
+def _assert_same_grasps(a, b, *, xy_m, theta):
+    """Two classified rollouts of WELL_POSED_MM x PERTS: the part held in all of them, the same
+    in-hand poses within (xy_m, theta) where the physics sets them (`_determined`), and in both
+    the designs differ at the 2 mm offset (deep grooves centre it, the flat finger keeps it)."""
+    np.testing.assert_array_equal(_held(a), _held(b))
+    assert _held(a).all()
+    err = np.abs(np.asarray(a.in_hand) - np.asarray(b.in_hand))[_determined(WELL_POSED_MM)]
+    assert err[:, :2].max() < xy_m and err[:, 2].max() < theta
+    for o in (a, b):
+        y = np.asarray(o.in_hand)[:, 1, 1]
+        assert abs(y[0]) < 0.5e-3 and abs(y[1]) < 0.5e-3 and abs(y[3]) < 0.5e-3
+        assert abs(y[2]) > 1.5e-3 and abs(y[4]) > 1.5e-3
 
 
 def test_mjx_matches_c_on_short_schedule(short_task, compiled):
@@ -137,14 +139,9 @@ def test_mjx_matches_c_on_short_schedule(short_task, compiled):
     c = grasp.simulate_c(sc, short_task, jax.tree_util.tree_map(np.asarray, params), PERTS)
     om = grasp.classify(sc, short_task, m, params.stroke)
     oc = grasp.classify(sc, short_task, c, np.asarray(params.stroke))
-    # Both engines lift the part in the same rollouts.
-    np.testing.assert_array_equal(_held(om), _held(oc))
-    assert _held(oc).all()
-    # Same in-hand pose within the alignment tolerances' scale where the physics sets it.
-    err_xy, err_theta = _pose_err(om, oc, _determined(WELL_POSED_MM))
-    assert err_xy < 0.3e-3 and err_theta < 1 * DEG
-    for o in (om, oc):
-        _assert_designs_differ_at_the_offset(o)
+    # Both engines lift the part in the same rollouts, to the same in-hand pose within the
+    # alignment tolerances' scale.
+    _assert_same_grasps(om, oc, xy_m=0.3e-3, theta=1 * DEG)
 
 
 def test_flatten_worlds_pairs_each_world_with_its_design(short_task):
@@ -198,14 +195,9 @@ def test_flat_worlds_equal_chunked_designs_x_perturbations(short_task, compiled)
         assert np.asarray(y).shape == np.asarray(x).shape
     oc, of = (grasp.classify(sc, short_task, s, params.stroke) for s in (chunked, flat))
     assert np.asarray(oc.status).shape == (5, 2)
-    np.testing.assert_array_equal(_held(of), _held(oc))
-    assert _held(of).all()
     # The layouts order the float operations differently: the same in-hand poses to 0.1 mm /
-    # 0.2 deg where the physics sets the pose (`_determined`), not bit-equal states.
-    err_xy, err_theta = _pose_err(of, oc, _determined(WELL_POSED_MM))
-    assert err_xy < 0.1e-3 and err_theta < 0.2 * DEG
-    for o in (oc, of):
-        _assert_designs_differ_at_the_offset(o)
+    # 0.2 deg, not bit-equal states.
+    _assert_same_grasps(of, oc, xy_m=0.1e-3, theta=0.2 * DEG)
 
 
 def _warp_ready() -> bool:
