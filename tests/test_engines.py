@@ -122,14 +122,15 @@ def _assert_same_grasps(a, b, *, xy_m, theta):
     """Two classified rollouts of WELL_POSED_MM x PERTS: the part held in all of them, the same
     in-hand poses within (xy_m, theta) where the physics sets them (`_determined`), and in both
     the designs differ at the 2 mm offset (deep grooves centre it, the flat finger keeps it)."""
-    np.testing.assert_array_equal(_held(a), _held(b))
-    assert _held(a).all()
+    held = _held(a)
+    np.testing.assert_array_equal(held, _held(b))
+    assert held.all()
     err = np.abs(np.asarray(a.in_hand) - np.asarray(b.in_hand))[_determined(WELL_POSED_MM)]
     assert err[:, :2].max() < xy_m and err[:, 2].max() < theta
+    deep = np.asarray(WELL_POSED_MM) > 0.0
     for o in (a, b):
-        y = np.asarray(o.in_hand)[:, 1, 1]
-        assert abs(y[0]) < 0.5e-3 and abs(y[1]) < 0.5e-3 and abs(y[3]) < 0.5e-3
-        assert abs(y[2]) > 1.5e-3 and abs(y[4]) > 1.5e-3
+        y = np.abs(np.asarray(o.in_hand)[:, 1, 1])  # in-hand y at the 2 mm offset (PERTS[1])
+        assert np.all(y[deep] < 0.5e-3) and np.all(y[~deep] > 1.5e-3)
 
 
 def test_mjx_matches_c_on_short_schedule(short_task, compiled):
