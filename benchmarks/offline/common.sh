@@ -9,8 +9,10 @@ left_of() { echo $(( $1 - $(el) - 5 )); }
 : "${OUT:=$PWD/out}"; mkdir -p "$OUT"
 export PYTHONPATH=/tmp/site:/tmp/warpsite:$PWD
 export WARP_CACHE_PATH=/tmp/wc MJXGRIP_CACHE_DIR=${MJXGRIP_CACHE_DIR:-/tmp/mjc} PYTHONFAULTHANDLER=1
-# mjxgrip.kernels is the top-level kernels/ folder (pyproject's package-dir); from the tree:
+# mjxgrip.kernels and mjxgrip.configs are the top-level kernels/ and configs/ folders
+# (pyproject's package-dir); from the tree:
 [ -e mjxgrip/kernels ] || ln -s ../kernels mjxgrip/kernels
+[ -e mjxgrip/configs ] || ln -s ../configs mjxgrip/configs
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader  # the card, for RESULTS.md
 setup() {
   if [ -f /tmp/setup.ok ]; then echo "setup: already done"; return 0; fi
