@@ -60,7 +60,9 @@ def main(argv=None) -> int:
         design = report[which]["design"]
         finger = _finger(task, design)
         step = jnp.float32(math.radians(design["theta_step_deg"]))
-        vis = api._vision_perturbations(key, ctx, vision.errors_for_step(ctx.table, step), num)
+        vis = api._vision_perturbations(
+            key, ctx.table, vision.errors_for_step(ctx.table, step), num
+        )
         perts = np.concatenate([ctx.grid, np.asarray(vis)]).astype(np.float32)[None]
         flags = {}
         for name, fields in STEPS.items():

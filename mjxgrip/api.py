@@ -444,15 +444,16 @@ def _rollouts(ctx: TaskContext, finger: geometry.FingerParams, perts: jax.Array)
     return jax.pure_callback(host, shapes, finger, perts, vmap_method="sequential")
 
 
-def _vision_perturbations(key, ctx: TaskContext, errors: jax.Array, num: int) -> jax.Array:
-    """Grasp perturbations (num, 3) caused by matcher errors (S, 3) of one design.
+def _vision_perturbations(key, table, errors: jax.Array, num: int) -> jax.Array:
+    """Grasp perturbations (num, 3) caused by matcher errors (S, 3) of one design on the
+    vision table's (`vision.VisionTable`) scenes.
 
     The gripper is placed at the *estimated* pose; the part's true pose in the gripper frame is
     then R(-theta_est) (p_true - p_est) and theta_true - theta_est. Indices are drawn with `key`,
     shared by every design of a batch (common random numbers).
     """
     idx = jax.random.randint(key, (num,), 0, errors.shape[0])
-    truth = ctx.table.truth[idx]
+    truth = table.truth[idx]
     err = errors[idx]
     theta_est = truth[:, 2] + err[:, 2]
     c, s = jnp.cos(-theta_est), jnp.sin(-theta_est)
@@ -530,7 +531,7 @@ def evaluate_batch(key: jax.Array, design: Design, *, task: TaskSpec) -> Metrics
 
     with jax.named_scope("perturb"):
         nv = task.align.num_compensation_grasps
-        vis = jax.vmap(lambda e: _vision_perturbations(key, ctx, e, nv))(errors)  # (D, nv, 3)
+        vis = jax.vmap(lambda e: _vision_perturbations(key, ctx.table, e, nv))(errors)  # (D, nv, 3)
         grid = jnp.broadcast_to(jnp.asarray(ctx.grid), (num_designs,) + ctx.grid.shape)
         perts = jnp.concatenate([grid, vis], axis=1)
 
@@ -597,9 +598,9 @@ def compensation_draws(keys: jax.Array, design: Design, *, task: TaskSpec) -> di
     num_designs, num_draws = step.shape[0], keys.shape[0]
     nv = task.align.num_compensation_grasps
     errors, _, runtime = _vision_side(ctx, step)
-    vis = jax.vmap(lambda k: jax.vmap(lambda e: _vision_perturbations(k, ctx, e, nv))(errors))(
-        keys
-    )  # (K, D, nv, 3)
+    vis = jax.vmap(
+        lambda k: jax.vmap(lambda e: _vision_perturbations(k, ctx.table, e, nv))(errors)
+    )(keys)  # (K, D, nv, 3)
     vis = jnp.moveaxis(vis, 0, 1).reshape(num_designs, num_draws * nv, 3)
     nominal = jnp.broadcast_to(jnp.asarray(ctx.grid[ctx.centre]), (num_designs, 1, 3))
     snaps = _rollouts(ctx, finger, jnp.concatenate([nominal, vis], axis=1))

@@ -659,13 +659,19 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
 def host_jit(fn: Callable, **jit_kwargs) -> Callable:
     """`fn` jitted (`jax.jit(fn, **jit_kwargs)`) and run on the CPU device, with NumPy results:
     for host-side code (the C engine, reports) that would otherwise run jnp op by op, one
-    compile per operation (slow, and on a GPU machine it would also move the data there)."""
+    compile per operation (slow, and on a GPU machine it would also move the data there).
+    The arguments (but the `static_argnums`) are put on the CPU device explicitly, so that a
+    caller under `jax.transfer_guard("disallow")` may pass host data."""
     jitted = jax.jit(fn, **jit_kwargs)
+    static = jit_kwargs.get("static_argnums", ())
+    static = {static} if isinstance(static, int) else set(static)
 
     @functools.wraps(fn)
     def run(*args, **kwargs):
-        with jax.default_device(jax.devices("cpu")[0]):
-            return jax.tree.map(np.asarray, jitted(*args, **kwargs))
+        cpu = jax.devices("cpu")[0]
+        args = tuple(a if i in static else jax.device_put(a, cpu) for i, a in enumerate(args))
+        with jax.default_device(cpu):
+            return jax.tree.map(np.asarray, jitted(*args, **jax.device_put(kwargs, cpu)))
 
     return run
 

@@ -319,9 +319,15 @@ def _timed(seconds: dict[str, float], name: str):
         seconds[name] = time.perf_counter() - t
 
 
-def _timed_call(seconds: dict[str, float], name: str, fn: Callable[..., Any], *args) -> Any:
-    """`fn(*args)`, timed into seconds[name] (for a call in a thread)."""
-    with _timed(seconds, name):
+def _figure_job(seconds: dict[str, float], name: str, fn: Callable[..., Any], *args) -> Any:
+    """`fn(*args)` in a figure thread, timed into seconds[name], with JAX on the CPU device.
+
+    The figure threads run beside the main thread's device programs, so they take host
+    (NumPy) data only and run no program on the GPU: a program executed from a second thread
+    while a MuJoCo Warp call captures its CUDA graph on the same stream breaks the capture (the
+    default task's first run on an H100, 2026-12-21: Fig. 3's program beside the final
+    evaluation, `CUDA_ERROR_STREAM_CAPTURE_UNSUPPORTED`, then a failed Warp allocation)."""
+    with _timed(seconds, name), jax.default_device(jax.devices("cpu")[0]):
         return fn(*args)
 
 
@@ -340,22 +346,27 @@ def _grid_outcomes(task: TaskSpec, design: api.Design, extra: np.ndarray) -> gra
     return jax.tree_util.tree_map(lambda x: x[0], out)
 
 
-def _fig1_data(task: TaskSpec, design: api.Design, key: jax.Array):
-    """Fig. 1's data: `(vision-error perturbations (num, 3), grid + those grasps' outcomes)`.
-
-    `key` draws the vision errors: the final evaluation's key, so the plotted grasps are the
-    ones its compensation rate counts. Pure JAX and C MuJoCo (no MJX): `run` calls it in a
-    thread beside the final evaluation."""
+def _fig1_draw(key_data: jax.Array, table: Any, step: jax.Array, num: int) -> jax.Array:
+    """The vision-error perturbations (num, 3) that the key `key_data` draws for `step`."""
     from mjxgrip import vision
 
-    ctx = api.task_context(task)
-    step = jnp.asarray(design.vision.theta_step_rad)[0]
-    num = task.align.num_compensation_grasps
-    # jitted as one function: run op by op, its small ops compile one by one (slow on a GPU)
-    draw = jax.jit(
-        lambda k, s: api._vision_perturbations(k, ctx, vision.errors_for_step(ctx.table, s), num)
-    )
-    vis = np.asarray(draw(key, step))
+    key = jax.random.wrap_key_data(key_data)
+    return api._vision_perturbations(key, table, vision.errors_for_step(table, step), num)
+
+
+_fig1_draw_host = parallel.host_jit(_fig1_draw, static_argnums=3)
+
+
+def _fig1_data(task: TaskSpec, table: Any, design: api.Design, key_data: np.ndarray):
+    """Fig. 1's data: `(vision-error perturbations (num, 3), grid + those grasps' outcomes)`.
+
+    `key_data` (`jax.random.key_data`) is the final evaluation's key, so the plotted grasps
+    are the ones its compensation rate counts. Host in, host out: `table` (the task's vision
+    table), `design` and `key_data` are NumPy copies, and the draw runs on the CPU device and
+    the grasps on C MuJoCo (no MJX), so that `run` can call it in a thread beside the final
+    evaluation (`_figure_job`)."""
+    step = np.asarray(design.vision.theta_step_rad, np.float32)[0]
+    vis = _fig1_draw_host(key_data, table, step, task.align.num_compensation_grasps)
     return vis, _grid_outcomes(task, design, vis)
 
 
@@ -408,21 +419,26 @@ def _fig1(path: Path, task: TaskSpec, vis: np.ndarray, out: grasp.Outcomes, titl
     return {"compensation_rate_plotted": float(va.mean())}
 
 
-def _fig3_rows(task: TaskSpec) -> list[dict]:
-    """Fig. 3's rows from the vision table: angle-error std and runtime at 12 rotation steps.
-    Independent of the design (pure JAX): `run` computes them in a thread during the
-    re-selection."""
+def _fig3_stats(table: Any, runtime_model: Any, steps: jax.Array) -> tuple[Any, ...]:
+    """The vision table's statistics, template counts and runtimes at each of `steps`."""
     from mjxgrip import vision
 
-    ctx = api.task_context(task)
+    stats = jax.vmap(lambda s: api._vision_stats(table, vision.errors_for_step(table, s), s))(steps)
+    num = vision.num_templates_for_step(steps, table.range_rad)
+    return stats, num, vision.predict_runtime_s(runtime_model, num)
+
+
+_fig3_stats_host = parallel.host_jit(_fig3_stats)
+
+
+def _fig3_rows(task: TaskSpec, table: Any, runtime_model: Any) -> list[dict]:
+    """Fig. 3's rows from the vision table: angle-error std and runtime at 12 rotation steps.
+    Independent of the design. Host in (NumPy copies of the task's vision table and runtime
+    model), host out, JAX on the CPU device: `run` computes them in a thread during the
+    re-selection (`_figure_job`)."""
     lo, hi = api._step_bounds(task)
     steps = np.geomspace(max(lo, math.radians(0.5)), hi, 12).astype(np.float32)
-    fn = jax.jit(
-        jax.vmap(lambda s: api._vision_stats(ctx.table, vision.errors_for_step(ctx.table, s), s))
-    )
-    stats = fn(jnp.asarray(steps))
-    num = vision.num_templates_for_step(jnp.asarray(steps), ctx.table.range_rad)
-    runtime = np.asarray(vision.predict_runtime_s(ctx.runtime_model, num))
+    stats, num, runtime = _fig3_stats_host(table, runtime_model, steps)
     rows = [
         {
             "theta_step_deg": math.degrees(float(s)),
@@ -432,13 +448,7 @@ def _fig3_rows(task: TaskSpec) -> list[dict]:
             "gross_rate": float(g),
             "runtime_ms": float(r) * 1e3,
         }
-        for s, n, a, p, g, r in zip(
-            steps,
-            np.asarray(num),
-            *(np.asarray(x) for x in (stats[0], stats[1], stats[4])),
-            runtime,
-            strict=True,
-        )
+        for s, n, a, p, g, r in zip(steps, num, stats[0], stats[1], stats[4], runtime, strict=True)
     ]
     return rows
 
@@ -595,11 +605,17 @@ def run(
         )
     # The figures' host work runs in threads while the device runs the re-selection and the
     # final evaluation: Fig. 3's table statistics from here, Fig. 1's C MuJoCo rollouts of the
-    # final design once it is picked. Neither traces an MJX program (see run_workflow).
+    # final design once it is picked. They get host copies and run nothing on the device
+    # (`_figure_job`), nor trace an MJX program (see run_workflow).
     figs = ThreadPoolExecutor(2, thread_name_prefix="mjxgrip-figures") if primary else None
     stage_s: dict[str, float] = {}
     try:
-        fig3_rows = figs.submit(_timed_call, stage_s, "fig3", _fig3_rows, task) if figs else None
+        if figs:
+            ctx = api.task_context(task)
+            table, runtime_model = parallel.to_host((ctx.table, ctx.runtime_model))
+            fig3_rows = figs.submit(
+                _figure_job, stage_s, "fig3", _fig3_rows, task, table, runtime_model
+            )
         # Single device: all draws in one batch, without the grid (half the rollouts);
         # several: the already sharded evaluation, once per draw.
         draws = compiled_draws(task) if mesh is None else draws_from_evaluate(evaluate_unit)
@@ -610,11 +626,9 @@ def run(
         # The final design on generation 0's draw, the key of the initial evaluation
         # (run_workflow's, of the same unit-space design), whose metrics are the initial ones.
         eval_key = optimize.generation_keys(jax.random.key(task.optimize.seed), 0)[1]
-        fig1_data = (
-            figs.submit(_timed_call, stage_s, "fig1", _fig1_data, task, best, eval_key)
-            if figs
-            else None
-        )
+        if figs:
+            host = parallel.to_host((best, eval_key))
+            fig1_data = figs.submit(_figure_job, stage_s, "fig1", _fig1_data, task, table, *host)
         final_m = api.Metrics(
             **parallel.to_host(evaluate_unit(eval_key, jnp.asarray(best_unit)[None])[1])
         )

@@ -6,6 +6,7 @@ import dataclasses
 import importlib.util
 import json
 import math
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -193,7 +194,20 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
         vision=dataclasses.replace(task.vision, theta_step_deg=20.0),
         optimize=dataclasses.replace(task.optimize, num_generations=3, population=6),
     )
+    # The figure threads get host data only and make no implicit transfer: on a GPU a program
+    # they ran would share the stream of the main thread's MuJoCo Warp calls (_figure_job)
+    jobs, figure_job = [], workflow._figure_job
+
+    def host_only_job(seconds, name, fn, *args):
+        assert not any(isinstance(x, jax.Array) for x in jax.tree.leaves(args)), name
+        jobs.append((name, threading.current_thread().name))
+        with jax.transfer_guard("disallow"):
+            return figure_job(seconds, name, fn, *args)
+
+    monkeypatch.setattr(workflow, "_figure_job", host_only_job)
     rep = workflow.run(t, tmp_path, progress=False)
+    assert sorted(n for n, _ in jobs) == ["fig1", "fig3"], jobs
+    assert all(th.startswith("mjxgrip-figures") for _, th in jobs), jobs
     assert rep["decision"]["can_compensate_initially"] is False
     assert rep["decision"]["optimized"] is True
     opt = json.loads((tmp_path / "optimization.json").read_text())
