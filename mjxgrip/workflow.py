@@ -611,7 +611,6 @@ def run(
     stage_s: dict[str, float] = {}
     try:
         if figs:
-            ctx = api.task_context(task)
             table, runtime_model = parallel.to_host((ctx.table, ctx.runtime_model))
             fig3_rows = figs.submit(
                 _figure_job, stage_s, "fig3", _fig3_rows, task, table, runtime_model
