@@ -481,13 +481,14 @@ def _vision_stats(table, errors: jax.Array, step: jax.Array) -> tuple[jax.Array,
     )
 
 
-def _vision_side(ctx: TaskContext, step: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Matcher errors (D, S, 3), template counts (D,) and runtime per pick (D,) of steps (D,)."""
+def _vision_side(table, runtime_model, step: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Matcher errors (D, S, 3), template counts (D,) and runtime per pick (D,) of steps (D,),
+    from a vision table and runtime model (`vision.VisionTable`, `vision.RuntimeModel`)."""
     from mjxgrip import vision
 
-    errors = jax.vmap(lambda s: vision.errors_for_step(ctx.table, s))(step)
-    num_t = vision.num_templates_for_step(step, ctx.table.range_rad)
-    return errors, num_t, vision.predict_runtime_s(ctx.runtime_model, num_t)
+    errors = jax.vmap(lambda s: vision.errors_for_step(table, s))(step)
+    num_t = vision.num_templates_for_step(step, table.range_rad)
+    return errors, num_t, vision.predict_runtime_s(runtime_model, num_t)
 
 
 def _manufacturing(ctx: TaskContext, finger: geometry.FingerParams) -> tuple[jax.Array, ...]:
@@ -526,7 +527,7 @@ def evaluate_batch(key: jax.Array, design: Design, *, task: TaskSpec) -> Metrics
     num_designs = step.shape[0]
 
     with jax.named_scope("vision"):
-        errors, num_t, runtime = _vision_side(ctx, step)
+        errors, num_t, runtime = _vision_side(ctx.table, ctx.runtime_model, step)
         stats = jax.vmap(lambda e, s: _vision_stats(ctx.table, e, s))(errors, step)
 
     with jax.named_scope("perturb"):
@@ -597,7 +598,7 @@ def compensation_draws(keys: jax.Array, design: Design, *, task: TaskSpec) -> di
     finger, step = design.finger, jnp.asarray(design.vision.theta_step_rad, jnp.float32)
     num_designs, num_draws = step.shape[0], keys.shape[0]
     nv = task.align.num_compensation_grasps
-    errors, _, runtime = _vision_side(ctx, step)
+    errors, _, runtime = _vision_side(ctx.table, ctx.runtime_model, step)
     vis = jax.vmap(
         lambda k: jax.vmap(lambda e: _vision_perturbations(k, ctx.table, e, nv))(errors)
     )(keys)  # (K, D, nv, 3)

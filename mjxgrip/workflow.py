@@ -421,11 +421,8 @@ def _fig1(path: Path, task: TaskSpec, vis: np.ndarray, out: grasp.Outcomes, titl
 
 def _fig3_stats(table: Any, runtime_model: Any, steps: jax.Array) -> tuple[Any, ...]:
     """The vision table's statistics, template counts and runtimes at each of `steps`."""
-    from mjxgrip import vision
-
-    stats = jax.vmap(lambda s: api._vision_stats(table, vision.errors_for_step(table, s), s))(steps)
-    num = vision.num_templates_for_step(steps, table.range_rad)
-    return stats, num, vision.predict_runtime_s(runtime_model, num)
+    errors, num, runtime = api._vision_side(table, runtime_model, steps)
+    return jax.vmap(lambda e, s: api._vision_stats(table, e, s))(errors, steps), num, runtime
 
 
 _fig3_stats_host = parallel.host_jit(_fig3_stats)
