@@ -5,7 +5,8 @@ does) timed from the task's preparation to the written report, with each generat
 Env: MJXGRIP_BENCH_GENERATIONS: generations to run (default: the task's 30 at "full"; fewer
 gives a projection to the task's count). MJXGRIP_BENCH_SET: `section.key=value` overrides
 separated by ";" (e.g. "engine.impl=jax"). MJXGRIP_BENCH_REPORT: keep the run's report folder
-there (default: a temporary folder).
+there (default: a temporary folder). MJXGRIP_BENCH_STACKS: sample the main thread's stack every
+20 ms and write where its time went, as spans of the same innermost mjxgrip call, to that file.
 """
 
 from __future__ import annotations
@@ -106,6 +107,62 @@ def _watch_compiles(t0: float):
         monitoring.unregister_event_listener(on_event)
 
 
+def _frame_keys(frame) -> tuple[str, str]:
+    """The main thread's place, coarse and fine: the chain of its innermost mjxgrip calls
+    (function names; with line numbers and the innermost call of any code below them)."""
+    names, lines, leaf = [], [], None
+    while frame is not None:
+        code = frame.f_code
+        here = f"{Path(code.co_filename).stem}.{code.co_name}"
+        if leaf is None:
+            leaf = f"{here}:{frame.f_lineno}"
+        if "/mjxgrip/" in code.co_filename:
+            names.append(here)
+            lines.append(f"{here}:{frame.f_lineno}")
+        frame = frame.f_back
+    return " < ".join(names[:3]), " < ".join(lines[:4]) + f" | {leaf}"
+
+
+@contextlib.contextmanager
+def _sample_stacks(path: str | None, t0: float, every_s: float = 0.02):
+    """With a path: sample the main thread's stack every `every_s` in a daemon thread, and at the
+    end write the spans of consecutive samples at one coarse place (`_frame_keys`) of 0.1 s or
+    more, as `start_s duration_s place` lines, then the fine places' totals."""
+    import threading
+
+    if not path:
+        yield
+        return
+    main, samples, stop = threading.main_thread().ident, [], threading.Event()
+
+    def sample():
+        while not stop.wait(every_s):
+            frame = sys._current_frames().get(main)
+            samples.append((time.perf_counter() - t0, *_frame_keys(frame)))
+
+    thread = threading.Thread(target=sample, name="mjxgrip-stack-sampler", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+        spans, totals = [], {}
+        for t, coarse, fine in samples:
+            if spans and spans[-1][2] == coarse:
+                spans[-1][1] = t
+            else:
+                spans.append([t, t, coarse])
+            totals[fine] = totals.get(fine, 0.0) + every_s
+        with open(path, "w") as f:
+            for a, b, place in spans:
+                if b - a + every_s >= 0.1:
+                    f.write(f"{a:8.2f} {b - a + every_s:7.2f}  {place}\n")
+            f.write("\n# totals (s)\n")
+            for place, tot in sorted(totals.items(), key=lambda kv: -kv[1])[:80]:
+                f.write(f"{tot:8.2f}  {place}\n")
+
+
 class _Stamped:
     """A text stream that starts each line with the seconds since t0 (Warp's module loads and
     the compile records then show when they happened)."""
@@ -157,7 +214,8 @@ def bench_workflow(size: str) -> list[dict]:
 
     keep = os.environ.get("MJXGRIP_BENCH_REPORT")  # keep the report folder there
     stamped = contextlib.redirect_stdout(_Stamped(sys.stdout, t0))
-    with tempfile.TemporaryDirectory() as tmp, _watch_compiles(t0) as compiles, stamped:
+    stacks = _sample_stacks(os.environ.get("MJXGRIP_BENCH_STACKS"), t0)
+    with tempfile.TemporaryDirectory() as tmp, _watch_compiles(t0) as compiles, stamped, stacks:
         folder = Path(keep or tmp)
         rep = workflow.run(
             task,
