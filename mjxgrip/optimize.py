@@ -59,7 +59,7 @@ import os
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -68,6 +68,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxgrip.config import ConfigError, OptimizeSpec, TaskSpec, task_to_dict
+from mjxgrip.parallel import host_jit
 
 log = logging.getLogger("mjxgrip")
 
@@ -285,22 +286,32 @@ def init_state(key: jax.Array, x0_unit: jax.Array, *, spec: OptimizeSpec) -> Opt
         if spec.bounds == "transform" and (values.min() < 0.0 or values.max() > 1.0):
             bad = np.flatnonzero((values < 0.0) | (values > 1.0)).tolist()
             raise ValueError(f"x0_unit entries {bad} are out of range: allowed [0, 1]")
+    if values is None or isinstance(key, jax.core.Tracer):  # under a trace: part of it
+        return _canonical(_init_state_arrays(key, x0, spec))
+    # Else one program on the CPU, then onto the default device: run op by op, its few dozen
+    # array operations each compiled on their own took 3.7 s on an H100. Compiled once per
+    # number of parameters and the settings the state depends on (not, e.g., per seed).
+    used = dataclasses.replace(
+        OptimizeSpec(), population=spec.population, bounds=spec.bounds, sigma_init=spec.sigma_init
+    )
+    return _canonical(_init_state_host(key, x0, used))
+
+
+def _init_state_arrays(key: jax.Array, x0: jax.Array, spec: OptimizeSpec) -> OptState:
     num_dims = x0.shape[0]
     strategy = _strategy(num_dims, population_size(spec, num_dims))
     mean = bound_transform_inverse(x0) if spec.bounds == "transform" else x0
-    # evosax's `init` is a jit per strategy object; its few array ops run faster eagerly than
-    # they compile (one strategy per (n, pop), so this is a compile saved per problem size).
-    with jax.disable_jit():
-        es = strategy.init(key, mean, _es_params(strategy, spec))
-    return _canonical(
-        OptState(
-            es=es,
-            generation=jnp.zeros((), jnp.int32),
-            num_evals=jnp.zeros((), jnp.int32),
-            best_unit=_to_unit(mean, spec),
-            best_fitness=jnp.asarray(jnp.inf, jnp.float32),
-        )
+    es = strategy.init(key, mean, _es_params(strategy, spec))
+    return OptState(
+        es=es,
+        generation=jnp.zeros((), jnp.int32),
+        num_evals=jnp.zeros((), jnp.int32),
+        best_unit=_to_unit(mean, spec),
+        best_fitness=jnp.asarray(jnp.inf, jnp.float32),
     )
+
+
+_init_state_host = host_jit(_init_state_arrays, static_argnums=2)
 
 
 def call_objective(objective: Objective, key: jax.Array, unit: jax.Array):
@@ -685,6 +696,8 @@ class WorkflowResult:
       pareto: the Pareto front entries (empty when aux lacks `runtime_s`/`compensation_rate`).
       paths: written files by role (`checkpoint`, `json`, `convergence_png`, `pareto_png`).
       resumed_from: generation the run resumed from, or None.
+      plots: with `run_workflow(background=...)`, the future of the two PNG plots (its
+        `result()` raises their error); the paths above name them already. Else None.
     """
 
     best_unit: np.ndarray
@@ -696,6 +709,7 @@ class WorkflowResult:
     pareto: list[dict[str, Any]]
     paths: dict[str, str]
     resumed_from: int | None
+    plots: Future | None = None
 
 
 def _to_host(tree):
@@ -780,6 +794,12 @@ def _png_bytes(fig) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
     return buf.getvalue()
+
+
+def _write_plots(plots: dict[Path, Callable[[], bytes]]) -> None:
+    """Render each PNG and write it to its path."""
+    for path, render in plots.items():
+        _atomic_write(path, render())
 
 
 def _plot_convergence(history, population: int) -> bytes:
@@ -885,6 +905,7 @@ def run_workflow(
     on_generation: Callable[[int, GenerationRecord], None] | None = None,
     mesh: Any = None,
     compile_ahead: Sequence[Callable[[], Any]] = (),
+    background: Executor | None = None,
 ) -> WorkflowResult:
     """Evaluate the initial design, optimize with CMA-ES (checkpoint each generation), report.
 
@@ -917,6 +938,9 @@ def run_workflow(
         compiles of what they return run in a background thread while the generations run.
         An exception in either is logged, not raised (the later call compiles again and
         raises).
+      background: an executor for the convergence and Pareto plots (host work, about a second
+        on an H100 machine): they are rendered and written there while the caller goes on,
+        and `WorkflowResult.plots` is their future. None: here, before returning.
 
     Every trace runs on this thread, before the first execution: tracing a MuJoCo Warp
     rollout loads and defines Warp kernels, and a trace in a thread beside a running Warp
@@ -1038,12 +1062,18 @@ def run_workflow(
 
     state = host(state)
     pareto, points = _pareto_entries(history, target)
+    plots = {}
     if history and primary:
-        _atomic_write(out / "convergence.png", _plot_convergence(history, pop))
+        plots[out / "convergence.png"] = functools.partial(_plot_convergence, history, pop)
         paths["convergence_png"] = str(out / "convergence.png")
     if points and primary:
-        _atomic_write(out / "pareto.png", _plot_pareto(points))
+        plots[out / "pareto.png"] = functools.partial(_plot_pareto, points)
         paths["pareto_png"] = str(out / "pareto.png")
+    plotted = None
+    if background is not None and plots:
+        plotted = background.submit(_write_plots, plots)
+    else:
+        _write_plots(plots)
     best_unit = np.asarray(state.best_unit) if history else x0
     best_fitness = float(state.best_fitness) if history else initial["fitness"]
     if history and np.isfinite(initial["fitness"]) and not best_fitness <= initial["fitness"]:
@@ -1097,4 +1127,5 @@ def run_workflow(
         pareto=pareto,
         paths=paths,
         resumed_from=resumed_from,
+        plots=plotted,
     )

@@ -248,13 +248,13 @@ def reselect(
     rates = list(per_draw.T)
     comp = per_draw.mean(-1)
     objective = np.asarray(
-        optimize.joint_objective(
+        _joint_objective_host(
             np.asarray(aux["runtime_s"])[:num],
-            comp,
+            comp.astype(np.float32),
             np.asarray(aux["stress_index"])[:num],
             np.asarray(aux["sane"])[:num],
-            target_rate=task.align.target_rate,
-            spec=task.optimize,
+            task.align.target_rate,
+            task.optimize,
         ),
         np.float64,
     )
@@ -270,6 +270,17 @@ def reselect(
         "draws": draws,
         "grasps": draws * task.align.num_compensation_grasps,
     }
+
+
+# Host-side versions of jnp code the workflow runs on host data once per run (run op by op on a
+# GPU machine, each operation would compile on its own and move the data to the GPU)
+_joint_objective_host = parallel.host_jit(
+    lambda runtime, comp, stress, sane, target_rate, spec: optimize.joint_objective(
+        runtime, comp, stress, sane, target_rate=target_rate, spec=spec
+    ),
+    static_argnums=(4, 5),
+)
+_unit_to_design_host = parallel.host_jit(unit_to_design, static_argnums=1)
 
 
 def _metrics_dict(m: api.Metrics, i: int = 0) -> dict[str, Any]:
@@ -525,6 +536,8 @@ def run(
     task, budget_msg = cpu_budget(task, preset_given=preset_given)
     if budget_msg:
         print(budget_msg, flush=True)
+    if api.engine_label(task) == "mjx-warp":
+        grasp.start_warp_init()  # beside the host work up to the task's MJX model
     init = api.initial_design(task)
     api.check_design(init, task)
     _space(task)  # the search ranges, before the long preparation
@@ -571,42 +584,44 @@ def run(
     primary = jax.process_index() == 0
     x0 = design_to_unit(init, task)
     names = [n for n, _, _ in _space(task)]
-    res = optimize.run_workflow(
-        task,
-        out,
-        evaluate=objective,
-        x0=x0,
-        param_names=names,
-        resume=resume,
-        progress=progress,
-        optimize_if_compensates=optimize_always,
-        on_generation=on_generation,
-        mesh=mesh,
-        # the re-selection's batch, traced before and compiled while the generations run
-        compile_ahead=[functools.partial(lower_draws, task)]
-        if mesh is None and task.optimize.reselect_draws
-        else [],
-    )
-    t_opt = time.perf_counter()
-    # The optimizer's own jitted evaluation, compiled for one design by the initial evaluation:
-    # the final metrics below (and the re-selection on several devices).
-    if mesh is None:
-        _, evaluate_unit = optimize.compiled(objective, task.optimize)
-    else:
-        _, evaluate_unit = parallel.sharded_compiled(objective, task.optimize, mesh)
-    if res.history and task.optimize.reselect_draws:
-        print(
-            f"re-selecting the final design: the best {population(task)} candidates on "
-            f"{task.optimize.reselect_draws} fresh vision-error draws...",
-            flush=True,
-        )
-    # The figures' host work runs in threads while the device runs the re-selection and the
-    # final evaluation: Fig. 3's table statistics from here, Fig. 1's C MuJoCo rollouts of the
-    # final design once it is picked. They get host copies and run nothing on the device
-    # (`_figure_job`), nor trace an MJX program (see run_workflow).
+    # Host work for the report runs in threads while the device runs the re-selection and the
+    # final evaluation: the convergence and Pareto plots, Fig. 3's table statistics from then
+    # on, Fig. 1's C MuJoCo rollouts of the final design once it is picked. They get host
+    # copies and run nothing on the device (`_figure_job`), nor trace an MJX program (see
+    # run_workflow).
     figs = ThreadPoolExecutor(2, thread_name_prefix="mjxgrip-figures") if primary else None
     stage_s: dict[str, float] = {}
     try:
+        res = optimize.run_workflow(
+            task,
+            out,
+            evaluate=objective,
+            x0=x0,
+            param_names=names,
+            resume=resume,
+            progress=progress,
+            optimize_if_compensates=optimize_always,
+            on_generation=on_generation,
+            mesh=mesh,
+            # the re-selection's batch, traced before and compiled while the generations run
+            compile_ahead=[functools.partial(lower_draws, task)]
+            if mesh is None and task.optimize.reselect_draws
+            else [],
+            background=figs,
+        )
+        t_opt = time.perf_counter()
+        # The optimizer's own jitted evaluation, compiled for one design by the initial
+        # evaluation: the final metrics below (and the re-selection on several devices).
+        if mesh is None:
+            _, evaluate_unit = optimize.compiled(objective, task.optimize)
+        else:
+            _, evaluate_unit = parallel.sharded_compiled(objective, task.optimize, mesh)
+        if res.history and task.optimize.reselect_draws:
+            print(
+                f"re-selecting the final design: the best {population(task)} candidates on "
+                f"{task.optimize.reselect_draws} fresh vision-error draws...",
+                flush=True,
+            )
         if figs:
             table, runtime_model = parallel.to_host((ctx.table, ctx.runtime_model))
             fig3_rows = figs.submit(
@@ -618,7 +633,7 @@ def run(
         chosen = reselect(task, draws, res.history, x0)
         best_unit = res.best_unit if chosen is None else chosen["unit"]
         t_reselect = time.perf_counter()
-        best = unit_to_design(jnp.asarray(best_unit)[None], task)
+        best = _unit_to_design_host(np.asarray(best_unit)[None], task)
         # The final design on generation 0's draw, the key of the initial evaluation
         # (run_workflow's, of the same unit-space design), whose metrics are the initial ones.
         eval_key = optimize.generation_keys(jax.random.key(task.optimize.seed), 0)[1]
@@ -631,6 +646,8 @@ def run(
         init_m = api.Metrics(**{k: np.asarray(v)[None] for k, v in res.initial["aux"].items()})
         t_eval = time.perf_counter()
         fig_inputs = (fig1_data.result(), fig3_rows.result()) if figs else None
+        if res.plots is not None:
+            res.plots.result()
     finally:
         if figs:
             figs.shutdown(wait=False, cancel_futures=True)

@@ -1,0 +1,44 @@
+# Side by side on one machine: setup, a 1-generation warm-up of this tree (once per machine),
+# then PAIRS pairs of repeat runs (every cache warm), a baseline tree's and this tree's in
+# turn. BASE: a folder with another version's mjxgrip/, benchmarks/, configs/ and kernels/
+# (e.g. `git archive COMMIT mjxgrip benchmarks configs kernels | tar -x -C base`). STACKS=1:
+# sample this tree's main thread (MJXGRIP_BENCH_STACKS) in the first pair. Everything comes
+# back in one file, runs.tgz.
+source benchmarks/offline/common.sh
+git log --oneline -1 2>/dev/null
+setup || exit 1
+TOTAL=${TOTAL:-590}; PAIRS=${PAIRS:-1}; FIRST=${FIRST:-1}
+: "${BASE:?BASE names the baseline tree}"
+if [ ! -f /tmp/warm.ok ]; then
+  MJXGRIP_BENCH_GENERATIONS=1 bench warm1 "${WLIM1:-220}" && touch /tmp/warm.ok
+fi
+base_bench() {
+  ( cd "$BASE" || exit 1
+    [ -e mjxgrip/kernels ] || ln -s ../kernels mjxgrip/kernels
+    [ -e mjxgrip/configs ] || ln -s ../configs mjxgrip/configs
+    export PYTHONPATH=/tmp/site:/tmp/warpsite:$PWD
+    bench "$@" )
+}
+for i in $(seq "$FIRST" $((FIRST + PAIRS - 1))); do
+  left=$(left_of "$TOTAL"); [ "$left" -gt 200 ] || break
+  base_bench "base$i" "$left"
+  left=$(left_of "$TOTAL"); [ "$left" -gt 190 ] || break
+  if [ "${STACKS:-0}" = 1 ] && [ "$i" = "$FIRST" ]; then
+    MJXGRIP_BENCH_STACKS=$OUT/stacks$i.txt bench "new$i" "$left"
+  else
+    bench "new$i" "$left"
+  fi
+done
+python3 - "$OUT" <<'PY'
+import json, pathlib, sys
+for f in sorted(pathlib.Path(sys.argv[1]).glob("*.jsonl")):
+    for line in f.read_text().splitlines():
+        r = json.loads(line)
+        keys = ("wall_s", "task_preparation_s", "initial_evaluation_s", "first_generation_s",
+                "generation_s", "reselection_s", "final_evaluation_s", "figures_and_report_s",
+                "final_theta_step_deg", "final_compensation_pooled")
+        print(f.stem, " ".join(f"{k[:-2] if k.endswith('_s') else k}={r[k]:.4g}" for k in keys))
+PY
+rm -rf "$OUT"/*_report
+tar -czf /tmp/runs.tgz -C "$OUT" . && rm -rf "$OUT"/* && mv /tmp/runs.tgz "$OUT/"
+echo "call done at $(el) s"
