@@ -356,24 +356,6 @@ WARP_CONTACTS_PER_WORLD = 32
 WARP_NJMAX = 256
 
 
-_warp_init: threading.Thread | None = None
-_warp_init_lock = threading.Lock()
-
-
-def start_warp_init() -> None:
-    """Start Warp's initialization (`warp.init()`: its CUDA set-up and kernel cache, 2-4 s on an
-    H100 machine) in a daemon thread, so that it runs beside the host work before the first
-    MuJoCo Warp `put_model`, which waits for it. Idempotent. An error in it is raised again
-    where Warp is first used (`put_model` initializes Warp itself when this one failed)."""
-    global _warp_init
-    with _warp_init_lock:
-        if _warp_init is None:
-            import warp
-
-            _warp_init = threading.Thread(target=warp.init, name="mjxgrip-warp-init", daemon=True)
-            _warp_init.start()
-
-
 def put_model(model: mujoco.MjModel, impl: str, device: Any = None) -> Any:
     """`mjx.put_model` for the given implementation. For MuJoCo Warp, solver and line-search
     iteration caps reached are not printed: the caps (`opt.iterations`, `opt.ls_iterations`) are
@@ -381,8 +363,6 @@ def put_model(model: mujoco.MjModel, impl: str, device: Any = None) -> Any:
     constraint rows) still print."""
     from mujoco import mjx
 
-    if impl == "warp" and _warp_init is not None:
-        _warp_init.join()  # `warp.init` is not safe to run twice at once
     mx = mjx.put_model(model, impl=impl, device=device)
     if impl == "warp":
         ow = mx.opt._impl

@@ -536,8 +536,6 @@ def run(
     task, budget_msg = cpu_budget(task, preset_given=preset_given)
     if budget_msg:
         print(budget_msg, flush=True)
-    if api.engine_label(task) == "mjx-warp":
-        grasp.start_warp_init()  # beside the host work up to the task's MJX model
     init = api.initial_design(task)
     api.check_design(init, task)
     _space(task)  # the search ranges, before the long preparation
