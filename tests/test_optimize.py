@@ -8,6 +8,7 @@ import json
 import logging
 import os
 import threading
+from concurrent.futures import Executor, Future
 from pathlib import Path
 
 import cma
@@ -461,6 +462,55 @@ def test_workflow_resume_equals_uninterrupted(tmp_path):
             progress=False,
             resume=True,
         )
+
+
+class _HeldExecutor(Executor):
+    """Runs nothing until `release()`: shows whether the submitter waited for its jobs."""
+
+    def __init__(self):
+        self.jobs = []
+
+    def submit(self, fn, /, *args, **kwargs):
+        future = Future()
+        self.jobs.append((future, fn, args, kwargs))
+        return future
+
+    def release(self):
+        for future, fn, args, kwargs in self.jobs:
+            try:
+                future.set_result(fn(*args, **kwargs))
+            except BaseException as e:  # noqa: BLE001 - handed on through the future
+                future.set_exception(e)
+
+
+def test_workflow_renders_its_plots_in_the_background(tmp_path):
+    """With `background`, run_workflow returns before its two plots are rendered (the
+    re-selection runs meanwhile in `mjxgrip run`); their future writes them."""
+    held = _HeldExecutor()
+    res = mo.run_workflow(
+        _task(), tmp_path, evaluate=_design_problem, x0=X0_3, progress=False, background=held
+    )
+    plots = [Path(res.paths[role]) for role in ("convergence_png", "pareto_png")]
+    assert res.plots is not None and len(held.jobs) == 1
+    assert not any(p.exists() for p in plots)  # not rendered before returning
+    assert json.loads((tmp_path / "optimization.json").read_text())["optimized"] is True
+    held.release()
+    res.plots.result()
+    for p in plots:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_init_state_on_the_host_equals_the_traced_one():
+    """`init_state` on concrete inputs runs as one CPU program and puts its state on the default
+    device; it equals the state traced into a caller's program, bit for bit."""
+    key = jax.random.key(3)
+    for spec in (SPEC2, OptimizeSpec(population=6, sigma_init=0.1, bounds="none")):
+        host = mo.init_state(key, X0_2, spec=spec)
+        traced = jax.jit(lambda k, x, spec=spec: mo.init_state(k, x, spec=spec))(key, X0_2)
+        for a, b in zip(jax.tree.leaves(host), jax.tree.leaves(traced), strict=True):
+            assert isinstance(a, jax.Array) and a.devices() == {jax.devices()[0]}
+            assert a.dtype == b.dtype and a.shape == b.shape
+            assert np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
 
 
 def test_workflow_stops_when_the_initial_design_compensates(tmp_path):
