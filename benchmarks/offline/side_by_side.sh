@@ -1,7 +1,7 @@
 # Side by side on one machine: setup, a 1-generation warm-up of this tree (once per machine),
 # then PAIRS pairs of repeat runs (every cache warm), a baseline tree's and this tree's in
-# turn. BASE: a folder with another version's mjxgrip/, benchmarks/, configs/ and kernels/
-# (e.g. `git archive COMMIT mjxgrip benchmarks configs kernels | tar -x -C base`). STACKS=1:
+# turn. BASE: a folder with another version's mjxgrip/, configs/, kernels/ and benchmark files
+# (README.md says how to make it). STACKS=1:
 # sample this tree's main thread (MJXGRIP_BENCH_STACKS) in the first pair. Everything comes
 # back in one file, runs.tgz.
 source benchmarks/offline/common.sh
