@@ -661,14 +661,15 @@ def host_jit(fn: Callable, **jit_kwargs) -> Callable:
     for host-side code (the C engine, reports) that would otherwise run jnp op by op, one
     compile per operation (slow, and on a GPU machine it would also move the data there).
     The arguments (but the `static_argnums`) are put on the CPU device explicitly, so that a
-    caller under `jax.transfer_guard("disallow")` may pass host data."""
+    caller under `jax.transfer_guard("disallow")` may pass host data. It runs on this process's
+    own CPU device: in a run over several processes, every process may call it."""
     jitted = jax.jit(fn, **jit_kwargs)
     static = jit_kwargs.get("static_argnums", ())
     static = {static} if isinstance(static, int) else set(static)
 
     @functools.wraps(fn)
     def run(*args, **kwargs):
-        cpu = jax.devices("cpu")[0]
+        cpu = jax.local_devices(backend="cpu")[0]  # this process's (not process 0's)
         args = tuple(a if i in static else jax.device_put(a, cpu) for i, a in enumerate(args))
         with jax.default_device(cpu):
             return jax.tree.map(np.asarray, jitted(*args, **jax.device_put(kwargs, cpu)))

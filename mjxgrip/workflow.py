@@ -338,7 +338,7 @@ def _figure_job(seconds: dict[str, float], name: str, fn: Callable[..., Any], *a
     while a MuJoCo Warp call captures its CUDA graph on the same stream breaks the capture (the
     default task's first run on an H100, 2026-12-21: Fig. 3's program beside the final
     evaluation, `CUDA_ERROR_STREAM_CAPTURE_UNSUPPORTED`, then a failed Warp allocation)."""
-    with _timed(seconds, name), jax.default_device(jax.devices("cpu")[0]):
+    with _timed(seconds, name), jax.default_device(jax.local_devices(backend="cpu")[0]):
         return fn(*args)
 
 
