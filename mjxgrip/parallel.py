@@ -87,6 +87,7 @@ __all__ = [
     "ShardedObjective",
     "replicate",
     "to_host",
+    "host_device",
     "host_jit",
     "sharded_generation_step",
     "sharded_compiled",
@@ -656,23 +657,33 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
     return jax.tree.map(put, tree)
 
 
+def host_device() -> jax.Device:
+    """This process's own CPU device (in a run over several processes, `jax.devices("cpu")[0]`
+    is process 0's): where host-side JAX runs."""
+    return jax.local_devices(backend="cpu")[0]
+
+
 def host_jit(fn: Callable, **jit_kwargs) -> Callable:
     """`fn` jitted (`jax.jit(fn, **jit_kwargs)`) and run on the CPU device, with NumPy results:
     for host-side code (the C engine, reports) that would otherwise run jnp op by op, one
     compile per operation (slow, and on a GPU machine it would also move the data there).
-    The arguments (but the `static_argnums`) are put on the CPU device explicitly, so that a
-    caller under `jax.transfer_guard("disallow")` may pass host data. It runs on this process's
-    own CPU device: in a run over several processes, every process may call it."""
+    The arguments (but the `static_argnums` and `static_argnames`) are put on the CPU device
+    explicitly, so that a caller under `jax.transfer_guard("disallow")` may pass host data. It
+    runs on this process's own CPU device (`host_device`): in a run over several processes,
+    every process may call it."""
     jitted = jax.jit(fn, **jit_kwargs)
     static = jit_kwargs.get("static_argnums", ())
     static = {static} if isinstance(static, int) else set(static)
+    names = jit_kwargs.get("static_argnames", ())
+    names = {names} if isinstance(names, str) else set(names)
 
     @functools.wraps(fn)
     def run(*args, **kwargs):
-        cpu = jax.local_devices(backend="cpu")[0]  # this process's (not process 0's)
+        cpu = host_device()
         args = tuple(a if i in static else jax.device_put(a, cpu) for i, a in enumerate(args))
+        kwargs = {k: v if k in names else jax.device_put(v, cpu) for k, v in kwargs.items()}
         with jax.default_device(cpu):
-            return jax.tree.map(np.asarray, jitted(*args, **jax.device_put(kwargs, cpu)))
+            return jax.tree.map(np.asarray, jitted(*args, **kwargs))
 
     return run
 

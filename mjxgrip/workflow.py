@@ -253,8 +253,8 @@ def reselect(
             comp.astype(np.float32),
             np.asarray(aux["stress_index"])[:num],
             np.asarray(aux["sane"])[:num],
-            task.align.target_rate,
-            task.optimize,
+            target_rate=task.align.target_rate,
+            spec=task.optimize,
         ),
         np.float64,
     )
@@ -275,10 +275,7 @@ def reselect(
 # Host-side versions of jnp code the workflow runs on host data once per run (run op by op on a
 # GPU machine, each operation would compile on its own and move the data to the GPU)
 _joint_objective_host = parallel.host_jit(
-    lambda runtime, comp, stress, sane, target_rate, spec: optimize.joint_objective(
-        runtime, comp, stress, sane, target_rate=target_rate, spec=spec
-    ),
-    static_argnums=(4, 5),
+    optimize.joint_objective, static_argnames=("target_rate", "spec")
 )
 _unit_to_design_host = parallel.host_jit(unit_to_design, static_argnums=1)
 
@@ -338,7 +335,7 @@ def _figure_job(seconds: dict[str, float], name: str, fn: Callable[..., Any], *a
     while a MuJoCo Warp call captures its CUDA graph on the same stream breaks the capture (the
     default task's first run on an H100, 2026-12-21: Fig. 3's program beside the final
     evaluation, `CUDA_ERROR_STREAM_CAPTURE_UNSUPPORTED`, then a failed Warp allocation)."""
-    with _timed(seconds, name), jax.default_device(jax.local_devices(backend="cpu")[0]):
+    with _timed(seconds, name), jax.default_device(parallel.host_device()):
         return fn(*args)
 
 
