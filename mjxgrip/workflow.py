@@ -22,11 +22,12 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import gc
 import json
 import math
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -339,18 +340,24 @@ def _figure_job(seconds: dict[str, float], name: str, fn: Callable[..., Any], *a
         return fn(*args)
 
 
-def _grid_outcomes(task: TaskSpec, design: api.Design, extra: np.ndarray) -> grasp.Outcomes:
-    """Host-side outcomes of one design over the grid plus `extra` perturbations (for figures).
+def _plane_outcomes(task: TaskSpec, design: api.Design, extra: np.ndarray) -> grasp.Outcomes:
+    """Host-side outcomes of one design over the grid's plane through its centre along dx (the
+    (ny * nt) grasps at the centre's dx, the plane Fig. 1 shows) plus `extra` perturbations.
 
     Rolled out on C MuJoCo (all cores) whatever the task's engine: one design's ~1k rollouts
     take seconds there, where an MJX engine would compile its rollouts for this shape
     again (tens of seconds). The engines agree on >= 95 % of aligned flags (tests/test_engines).
+    The plane holds the grid's centre, the nominal grasp that `classify` measures the in-hand
+    pose against, so every outcome equals that of a rollout of the whole grid.
     """
     ctx = api.task_context(task)
-    perts = np.concatenate([ctx.grid, extra]).astype(np.float32)[None]
+    nx, ny, nt = ctx.grid_shape
+    plane = ctx.grid.reshape(nx, ny * nt, 3)[nx // 2]
+    centre = ctx.centre - (nx // 2) * ny * nt
+    perts = np.concatenate([plane, extra]).astype(np.float32)[None]
     finger = jax.tree_util.tree_map(np.asarray, design.finger)
     snaps = grasp.simulate_c(ctx.scene, task, finger, perts, num_threads=task.engine.num_threads)
-    out = grasp.classify_host(ctx.scene, task, snaps, finger.stroke, nominal=ctx.centre)
+    out = grasp.classify_host(ctx.scene, task, snaps, finger.stroke, nominal=centre)
     return jax.tree_util.tree_map(lambda x: x[0], out)
 
 
@@ -366,7 +373,8 @@ _fig1_draw_host = parallel.host_jit(_fig1_draw, static_argnums=3)
 
 
 def _fig1_data(task: TaskSpec, table: Any, design: api.Design, key_data: np.ndarray):
-    """Fig. 1's data: `(vision-error perturbations (num, 3), grid + those grasps' outcomes)`.
+    """Fig. 1's data: `(vision-error perturbations (num, 3), the outcomes of the grid's plane at
+    dx = 0 and of those grasps)` (`_plane_outcomes`).
 
     `key_data` (`jax.random.key_data`) is the final evaluation's key, so the plotted grasps
     are the ones its compensation rate counts. Host in, host out: `table` (the task's vision
@@ -375,7 +383,7 @@ def _fig1_data(task: TaskSpec, table: Any, design: api.Design, key_data: np.ndar
     evaluation (`_figure_job`)."""
     step = np.asarray(design.vision.theta_step_rad, np.float32)[0]
     vis = _fig1_draw_host(key_data, table, step, task.align.num_compensation_grasps)
-    return vis, _grid_outcomes(task, design, vis)
+    return vis, _plane_outcomes(task, design, vis)
 
 
 def _fig1(path: Path, task: TaskSpec, vis: np.ndarray, out: grasp.Outcomes, title: str) -> dict:
@@ -386,11 +394,9 @@ def _fig1(path: Path, task: TaskSpec, vis: np.ndarray, out: grasp.Outcomes, titl
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ctx = api.task_context(task)
-    g = ctx.grid.shape[0]
-    shape = ctx.grid_shape
     xs, ys, ts = grasp.grid_axes(task.perturb)
-    al = out.aligned[:g].reshape(shape)[shape[0] // 2]  # (ny, nt) at dx = 0
+    g = len(ys) * len(ts)
+    al = out.aligned[:g].reshape(len(ys), len(ts))  # the plane at dx = 0
     fig, ax = plt.subplots(figsize=(7, 5))
     dy = (ys[1] - ys[0]) * 1e3 / 2 if len(ys) > 1 else 0.5
     dt = math.degrees(ts[1] - ts[0]) / 2 if len(ts) > 1 else 0.5
@@ -458,6 +464,16 @@ def _fig3_rows(task: TaskSpec, table: Any, runtime_model: Any) -> list[dict]:
     return rows
 
 
+def _num_templates(step_rad: jax.Array, range_rad: float) -> jax.Array:
+    """`vision.num_templates_for_step`, for `_num_templates_host` (Fig. 3 in a figure thread)."""
+    from mjxgrip import vision
+
+    return vision.num_templates_for_step(step_rad, range_rad)
+
+
+_num_templates_host = parallel.host_jit(_num_templates, static_argnums=1)
+
+
 def _fig3(path: Path, task: TaskSpec, rows: list[dict], chosen_deg: list[tuple[str, float]]):
     """The paper's Fig. 3 from `_fig3_rows`: runtime and angle-error std vs quantization, with
     the `(label, step in degrees)` designs marked."""
@@ -465,8 +481,6 @@ def _fig3(path: Path, task: TaskSpec, rows: list[dict], chosen_deg: list[tuple[s
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from mjxgrip import vision
 
     ctx = api.task_context(task)
     fig, ax = plt.subplots(figsize=(7, 4.5))
@@ -490,15 +504,19 @@ def _fig3(path: Path, task: TaskSpec, rows: list[dict], chosen_deg: list[tuple[s
     )
     ax2.set_ylabel("angle error std [deg]", color="tab:red")
     for label, deg in chosen_deg:
-        n = float(
-            vision.num_templates_for_step(jnp.float32(math.radians(deg)), ctx.table.range_rad)
-        )
+        n = float(_num_templates_host(np.float32(math.radians(deg)), ctx.table.range_rad))
         ax.axvline(n, ls="--", color="gray")
         ax.text(n, ax.get_ylim()[1], f" {label}: {deg:.2f} deg", rotation=90, va="top", fontsize=7)
     ax.set_title("vision: runtime and angle error against the rotation quantization")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def _fig3_when_ready(out: Path, task: TaskSpec, rows: Future, steps: list[tuple[str, float]]):
+    """Fig. 3 (`out/fig3_quantization.png`) once its rows (a future) are computed; the rows."""
+    _fig3(out / "fig3_quantization.png", task, rows.result(), steps)
+    return rows.result()
 
 
 def run(
@@ -526,7 +544,73 @@ def run(
     With several devices (or processes, `parallel.initialize_distributed`) the population of
     each generation is sharded over them (`population_mesh`); every process runs this function
     and process 0 writes the files.
+
+    Python's automatic garbage collection is deferred until the first generation's end
+    (`_gc_deferred`).
     """
+    with _gc_deferred() as started:
+
+        def on_gen(gen: int, record: Any) -> None:
+            started()
+            if on_generation is not None:
+                on_generation(gen, record)
+
+        return _run(
+            task,
+            out_dir,
+            resume=resume,
+            progress=progress,
+            preset_given=preset_given,
+            optimize_always=optimize_always,
+            on_generation=on_gen,
+        )
+
+
+@contextlib.contextmanager
+def _gc_deferred():
+    """Python's automatic garbage collection off until `started()` (yielded) or the block's end.
+
+    A run's start builds long-lived objects and little garbage: it imports MuJoCo Warp, builds
+    the scene and its model and traces three programs, about 0.8 million Python objects that
+    survive, with about 11k objects of cyclic garbage on the default task (with 40 vision
+    scenes). The collector would traverse the growing heap again and again meanwhile: on the
+    2-core CPU, with MuJoCo Warp's CPU backend, the task context and the three traces took about
+    27 s, 6-7 s of it in collections (eight of them full; timed with `gc.callbacks`).
+    `started()` freezes the objects alive then (`gc.freeze`: later collections skip them) and
+    turns collection back on (if it was on); the block's end unfreezes them. Where frozen
+    objects existed before (the caller's own `gc.freeze`), nothing is frozen or unfrozen here.
+    """
+    enabled, own = gc.isenabled(), gc.get_freeze_count() == 0
+    state = {"deferred": True, "froze": False}
+
+    def started() -> None:
+        if state["deferred"]:
+            state["deferred"] = False
+            if own:
+                gc.freeze()
+                state["froze"] = True
+            if enabled:
+                gc.enable()
+
+    gc.disable()
+    try:
+        yield started
+    finally:
+        started()
+        if state["froze"]:
+            gc.unfreeze()
+
+
+def _run(
+    task: TaskSpec,
+    out_dir: str | Path,
+    *,
+    resume: bool,
+    progress: bool,
+    preset_given: bool,
+    optimize_always: bool,
+    on_generation: Callable[[int, Any], None],
+) -> dict[str, Any]:
     t_start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -581,9 +665,9 @@ def run(
     names = [n for n, _, _ in _space(task)]
     # Host work for the report runs in threads while the device runs the re-selection and the
     # final evaluation: the convergence and Pareto plots, Fig. 3's table statistics from then
-    # on, Fig. 1's C MuJoCo rollouts of the final design once it is picked. They get host
-    # copies and run nothing on the device (`_figure_job`), nor trace an MJX program (see
-    # run_workflow).
+    # on and its plot once the final design is picked, Fig. 1's C MuJoCo rollouts of that
+    # design. They get host copies and run nothing on the device (`_figure_job`), nor trace an
+    # MJX program (see run_workflow).
     figs = ThreadPoolExecutor(2, thread_name_prefix="mjxgrip-figures") if primary else None
     stage_s: dict[str, float] = {}
     try:
@@ -629,18 +713,26 @@ def run(
         best_unit = res.best_unit if chosen is None else chosen["unit"]
         t_reselect = time.perf_counter()
         best = _unit_to_design_host(np.asarray(best_unit)[None], task)
+        init_design, final_design = _design_dict(init, task), _design_dict(best, task)
         # The final design on generation 0's draw, the key of the initial evaluation
         # (run_workflow's, of the same unit-space design), whose metrics are the initial ones.
         eval_key = optimize.generation_keys(jax.random.key(task.optimize.seed), 0)[1]
         if figs:
             host = parallel.to_host((best, eval_key))
             fig1_data = figs.submit(_figure_job, stage_s, "fig1", _fig1_data, task, table, *host)
+            steps = [
+                ("initial", init_design["theta_step_deg"]),
+                ("optimized", final_design["theta_step_deg"]),
+            ]
+            fig3_plot = figs.submit(
+                _figure_job, stage_s, "fig3_plot", _fig3_when_ready, out, task, fig3_rows, steps
+            )
         final_m = api.Metrics(
             **parallel.to_host(evaluate_unit(eval_key, jnp.asarray(best_unit)[None])[1])
         )
         init_m = api.Metrics(**{k: np.asarray(v)[None] for k, v in res.initial["aux"].items()})
         t_eval = time.perf_counter()
-        fig_inputs = (fig1_data.result(), fig3_rows.result()) if figs else None
+        fig_inputs = (fig1_data.result(), fig3_plot.result()) if figs else None
         if res.plots is not None:
             res.plots.result()
     finally:
@@ -648,7 +740,6 @@ def run(
             figs.shutdown(wait=False, cancel_futures=True)
     target = task.align.target_rate
     init_d, final_d = _metrics_dict(init_m), _metrics_dict(final_m)
-    init_design, final_design = _design_dict(init, task), _design_dict(best, task)
     init_d["theta_step_deg"] = init_design["theta_step_deg"]
     final_d["theta_step_deg"] = final_design["theta_step_deg"]
     can_init = init_d["compensation_rate"] >= target
@@ -683,9 +774,6 @@ def run(
                 f"optimized: step {final_design['theta_step_deg']:.2f} deg, compensation "
                 f"{final_d['compensation_rate']:.1%} (target {target:.0%})",
             )
-            steps = [("initial", init_design["theta_step_deg"])]
-            steps.append(("optimized", final_design["theta_step_deg"]))
-            _fig3(out / "fig3_quantization.png", task, fig3, steps)
     lines = [
         "mjxgrip run: joint finger + vision design",
         f"task: part {task.part.kind}, finger cut {task.finger.cut}, target compensation "
@@ -785,10 +873,10 @@ def run(
             "reselection": t_reselect - t_opt,
             "final_evaluation": t_eval - t_reselect,
             "figures_and_report": time.perf_counter() - t_eval,
-            # its parts: the STL export and the plots, after the final evaluation; Fig. 1's
-            # data (C MuJoCo rollouts of the final design) and Fig. 3's (the vision table's
-            # statistics), computed in threads beside the re-selection and the final
-            # evaluation (their seconds overlap those stages)
+            # its parts: the STL export and Fig. 1's plot, after the final evaluation; Fig. 1's
+            # data (C MuJoCo rollouts of the final design), Fig. 3's (the vision table's
+            # statistics) and Fig. 3's plot, computed in threads beside the re-selection and the
+            # final evaluation (their seconds overlap those stages)
             **{f"figures_{k}": v for k, v in stage_s.items()},
         },
         "config": task_to_dict(task),

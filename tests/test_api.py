@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import gc
 import importlib.util
 import json
 import math
@@ -186,6 +187,29 @@ def test_bad_search_ranges_name_the_field(ranges, match, tmp_path):
     assert not any(tmp_path.iterdir())
 
 
+def test_gc_deferred_freezes_and_restores_only_its_own():
+    """Collection off in the block, on (with the heap frozen) after `started()`, and the
+    caller's own settings (collection off, objects frozen) left as they were."""
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    with workflow._gc_deferred() as started:
+        assert not gc.isenabled()
+        started()
+        assert gc.isenabled() and gc.get_freeze_count() > 0
+        started()  # once only
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    gc.disable()
+    gc.freeze()
+    frozen = gc.get_freeze_count()  # it falls as frozen objects are freed
+    try:
+        with workflow._gc_deferred() as started:
+            started()
+            assert not gc.isenabled() and 0 < gc.get_freeze_count() <= frozen
+        assert not gc.isenabled() and 0 < gc.get_freeze_count() <= frozen
+    finally:
+        gc.unfreeze()
+        gc.enable()
+
+
 def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp_path, monkeypatch):
     """Flat finger + 20 deg quantization: reported as unable to compensate; CMA-ES improves it."""
     t = dataclasses.replace(
@@ -205,8 +229,22 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
             return figure_job(seconds, name, fn, *args)
 
     monkeypatch.setattr(workflow, "_figure_job", host_only_job)
-    rep = workflow.run(t, tmp_path, progress=False)
-    assert sorted(n for n, _ in jobs) == ["fig1", "fig3"], jobs
+    # garbage collection is deferred from the start to the first generation's end
+    gc_on, task_context = [], api.task_context
+
+    def recorded_context(*a, **k):
+        gc_on.append(("context", gc.isenabled()))
+        return task_context(*a, **k)
+
+    monkeypatch.setattr(api, "task_context", recorded_context)
+    rep = workflow.run(
+        t, tmp_path, progress=False, on_generation=lambda g, r: gc_on.append((g, gc.isenabled()))
+    )
+    first = [g for g, _ in gc_on].index(0)
+    assert first > 0 and not any(on for _, on in gc_on[:first]), gc_on
+    assert [g for g, on in gc_on[first:] if on and g != "context"] == [0, 1, 2], gc_on
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    assert sorted(n for n, _ in jobs) == ["fig1", "fig3", "fig3_plot"], jobs
     assert all(th.startswith("mjxgrip-figures") for _, th in jobs), jobs
     assert rep["decision"]["can_compensate_initially"] is False
     assert rep["decision"]["optimized"] is True
