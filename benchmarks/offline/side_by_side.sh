@@ -1,9 +1,9 @@
 # Side by side on one machine: setup, a 1-generation warm-up of this tree (once per machine),
-# then PAIRS pairs of repeat runs (every cache warm), a baseline tree's and this tree's in
-# turn. BASE: a folder with another version's mjxgrip/, configs/, kernels/ and benchmark files
-# (README.md says how to make it). STACKS=1:
-# sample this tree's main thread (MJXGRIP_BENCH_STACKS) in the first pair. Everything comes
-# back in one file, runs.tgz.
+# then repeat runs (every cache warm) of a baseline tree and of this tree, in the order SEQ
+# gives (by default PAIRS pairs, the baseline's run first). BASE: a folder with another
+# version's mjxgrip/, configs/, kernels/ and benchmark files (README.md says how to make it).
+# STACKS=1: sample the main thread (MJXGRIP_BENCH_STACKS) in this tree's run newFIRST.
+# Everything comes back in one file, runs.tgz.
 source benchmarks/offline/common.sh
 git log --oneline -1 2>/dev/null
 setup || exit 1
@@ -19,15 +19,21 @@ base_bench() {
     export PYTHONPATH=/tmp/site:/tmp/warpsite:$PWD
     bench "$@" )
 }
-for i in $(seq "$FIRST" $((FIRST + PAIRS - 1))); do
-  left=$(left_of "$TOTAL"); [ "$left" -gt 200 ] || break
-  base_bench "base$i" "$left"
-  left=$(left_of "$TOTAL"); [ "$left" -gt 190 ] || break
-  if [ "${STACKS:-0}" = 1 ] && [ "$i" = "$FIRST" ]; then
-    MJXGRIP_BENCH_STACKS=$OUT/stacks$i.txt bench "new$i" "$left"
-  else
-    bench "new$i" "$left"
-  fi
+# SEQ: the runs in order, e.g. "new2 new3 base2" (base*: the baseline tree; others: this tree);
+# by default PAIRS pairs "baseI newI" from I = FIRST. A run starts only if its limit is left.
+SEQ=${SEQ:-$(for i in $(seq "$FIRST" $((FIRST + PAIRS - 1))); do printf 'base%s new%s ' "$i" "$i"; done)}
+for tag in $SEQ; do
+  left=$(left_of "$TOTAL")
+  case $tag in
+    base*) [ "$left" -gt 200 ] || break; base_bench "$tag" "$left" ;;
+    *)
+      [ "$left" -gt 190 ] || break
+      if [ "${STACKS:-0}" = 1 ] && [ "$tag" = "new$FIRST" ]; then
+        MJXGRIP_BENCH_STACKS=$OUT/stacks_$tag.txt bench "$tag" "$left"
+      else
+        bench "$tag" "$left"
+      fi ;;
+  esac
 done
 python3 - "$OUT" <<'PY'
 import json, pathlib, sys
