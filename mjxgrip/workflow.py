@@ -574,8 +574,9 @@ def _gc_deferred():
     the scene and its model and traces three programs, about 0.8 million Python objects that
     survive, with about 11k objects of cyclic garbage on the default task (with 40 vision
     scenes). The collector would traverse the growing heap again and again meanwhile: on the
-    2-core CPU, with MuJoCo Warp's CPU backend, the task context and the three traces took about
-    27 s, 6-7 s of it in collections (eight of them full; timed with `gc.callbacks`).
+    2-core CPU, with MuJoCo Warp's CPU backend, the task context and the three traces took
+    27-31 s, 6-8 s of it in collections (eight of them full; timed with `gc.callbacks`), and
+    `from mujoco import mjx` alone took 8-12 s with collection on, 4.5-6 s with it off.
     `started()` freezes the objects alive then (`gc.freeze`: later collections skip them) and
     turns collection back on (if it was on); the block's end unfreezes them. Where frozen
     objects existed before (the caller's own `gc.freeze`), nothing is frozen or unfrozen here.
