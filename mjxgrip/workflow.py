@@ -394,7 +394,7 @@ def _fig1(path: Path, task: TaskSpec, vis: np.ndarray, out: grasp.Outcomes, titl
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    xs, ys, ts = grasp.grid_axes(task.perturb)
+    _, ys, ts = grasp.grid_axes(task.perturb)
     g = len(ys) * len(ts)
     al = out.aligned[:g].reshape(len(ys), len(ts))  # the plane at dx = 0
     fig, ax = plt.subplots(figsize=(7, 5))
@@ -545,8 +545,8 @@ def run(
     each generation is sharded over them (`population_mesh`); every process runs this function
     and process 0 writes the files.
 
-    Python's automatic garbage collection is deferred until the first generation's end
-    (`_gc_deferred`).
+    Python's automatic garbage collection is deferred until the first generation's end (or the
+    run's end, without generations): `_gc_deferred`.
     """
     with _gc_deferred() as started:
 
