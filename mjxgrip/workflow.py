@@ -513,10 +513,11 @@ def _fig3(path: Path, task: TaskSpec, rows: list[dict], chosen_deg: list[tuple[s
     plt.close(fig)
 
 
-def _fig3_when_ready(out: Path, task: TaskSpec, rows: Future, steps: list[tuple[str, float]]):
-    """Fig. 3 (`out/fig3_quantization.png`) once its rows (a future) are computed; the rows."""
-    _fig3(out / "fig3_quantization.png", task, rows.result(), steps)
-    return rows.result()
+def _fig3_when_ready(out: Path, task: TaskSpec, pending: Future, steps: list[tuple[str, float]]):
+    """Fig. 3 (`out/fig3_quantization.png`) once its rows (`pending`) are computed; the rows."""
+    rows = pending.result()
+    _fig3(out / "fig3_quantization.png", task, rows, steps)
+    return rows
 
 
 def run(
