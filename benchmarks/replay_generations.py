@@ -51,15 +51,21 @@ def load_history(run_dir: Path, meta: dict) -> dict[str, np.ndarray]:
     }
 
 
-def chosen_rank(run_dir: Path, hist: dict[str, np.ndarray], x0: np.ndarray) -> dict | None:
+def chosen_rank(
+    run_dir: Path, hist: dict[str, np.ndarray], x0: np.ndarray, task: config.TaskSpec
+) -> dict | None:
     """Where the re-selection's choice stood among its candidates (the run's best distinct
-    designs by fitness, `workflow.reselect`'s order): 0 = the initial design."""
+    designs by fitness, in `workflow.reselect`'s order): 0 = the initial design, 1 = the
+    optimizer's best-so-far. The choice is the candidate whose design is the report's final
+    one (fitness alone is ambiguous: equal runtimes and rates tie)."""
     rep = json.loads((run_dir / "report.json").read_text())
     sel = rep.get("final", {}).get("reselection")
     if not sel:
         return None
+    out = {"candidates": sel["candidates"], "generation": sel["generation"]}
     if sel["generation"] < 0:
-        return {"rank": 0, "candidates": sel["candidates"], "generation": -1}
+        return {"rank": 0, **out}
+    final = rep["final"]["design"]
     units = hist["unit_params"].reshape(-1, hist["unit_params"].shape[-1])
     fit = hist["fitness"].reshape(-1).astype(np.float64)
     order = np.argsort(np.where(np.isfinite(fit), fit, np.inf), kind="stable")
@@ -69,9 +75,16 @@ def chosen_rank(run_dir: Path, hist: dict[str, np.ndarray], x0: np.ndarray) -> d
             continue
         seen.add(units[i].tobytes())
         rank += 1
-        if np.isclose(fit[i], sel["fitness"], rtol=0, atol=1e-6):
-            return {"rank": rank, "candidates": sel["candidates"], "generation": sel["generation"]}
-    return {"rank": None, "candidates": sel["candidates"], "generation": sel["generation"]}
+        if rank >= sel["candidates"]:
+            break
+        d = workflow._design_dict(workflow._unit_to_design_host(units[i][None], task), task)
+        if all(
+            np.isclose(d[k], v, rtol=1e-5, atol=1e-6)
+            for k, v in final.items()
+            if isinstance(v, int | float)
+        ):
+            return {"rank": rank, **out}
+    return {"rank": None, **out}
 
 
 def main(argv=None) -> int:
@@ -105,7 +118,7 @@ def main(argv=None) -> int:
     _, evaluate = optimize.compiled(workflow.JointObjective(task), spec)
     with args.out.open("w") as out:
         for p in args.runs:
-            row = {"run": p.name, "chosen": chosen_rank(p, hists[p.name], x0)}
+            row = {"run": p.name, "chosen": chosen_rank(p, hists[p.name], x0, task)}
             print(json.dumps(row), flush=True)
             out.write(json.dumps(row) + "\n")
         # the compile (or the persistent cache's load) and the first executions
