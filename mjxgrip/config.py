@@ -449,10 +449,15 @@ class OptimizeSpec:
     penalty_weight: float = 1e4  # per unit of constraint violation (rate shortfall etc.)
     margin_weight: float = 0.1  # tie-break reward per unit of compensation rate above target
     checkpoint_every: int = 1  # generations between checkpoints; 0 = no checkpoints
-    # `mjxgrip run` picks its final design from the run's best `population` candidates (and the
-    # initial design) on this many fresh vision-error draws, not by the optimizer's best-so-far
-    # (the luckiest of many noisy draws); 0 = keep the best-so-far
+    # `mjxgrip run` picks its final design on this many fresh vision-error draws, not by the
+    # optimizer's best-so-far (the luckiest of many noisy draws); 0 = keep the best-so-far
     reselect_draws: int = 3
+    # ... among the run's best `reselect_candidates` distinct candidates by fitness, the initial
+    # design included (at most the population). 16: in five H100 runs of the default task
+    # (2026-12-22) the choice among 32 was the optimizer's 2nd or 3rd best, and a candidate's
+    # pooled rate comes from its own rollouts alone, so 16 would have chosen the same design in
+    # each, for half the re-selection's rollouts
+    reselect_candidates: int = 16
     # what `mjxgrip run` optimizes: these finger parameters (within geometry.PARAM_BOUNDS) and
     # the vision rotation step in [vision.table_step_deg, max_theta_step_deg]
     finger_params: tuple[str, ...] = ("cutdepth", "cutangle", "depth", "width", "force")
@@ -477,6 +482,7 @@ class OptimizeSpec:
         _check_range("optimize", "margin_weight", self.margin_weight, 0.0, 1e6)
         _check_range("optimize", "checkpoint_every", self.checkpoint_every, 0, 100_000)
         _check_range("optimize", "reselect_draws", self.reselect_draws, 0, 1000)
+        _check_range("optimize", "reselect_candidates", self.reselect_candidates, 2, 100_000)
         _check_range("optimize", "max_theta_step_deg", self.max_theta_step_deg, 0.1, 90.0)
         for name in self.finger_params:
             _check_choice("optimize", "finger_params[]", name, FINGER_FIELDS)

@@ -168,25 +168,35 @@ def compiled_draws(task: TaskSpec) -> Callable[[jax.Array, jax.Array], dict[str,
     )
 
 
+def reselect_size(task: TaskSpec) -> int:
+    """The re-selection's batch: `optimize.reselect_candidates`, at most the population."""
+    return min(task.optimize.reselect_candidates, population(task))
+
+
 def lower_draws(task: TaskSpec) -> jax.stages.Lowered:
     """`compiled_draws(task)` traced for the re-selection's shapes (`reselect`'s keys and its
-    population batch): the workflow traces it before the generations and compiles it in the
-    background while they run, so that the re-selection's call runs without compiling."""
+    batch, `reselect_size`): the workflow traces it before the generations and compiles it in
+    the background while they run, so that the re-selection's call runs without compiling."""
     keys = jax.random.split(jax.random.key(0), task.optimize.reselect_draws)
-    unit = jnp.zeros((population(task), len(_space(task))), jnp.float32)
+    unit = jnp.zeros((reselect_size(task), len(_space(task))), jnp.float32)
     return compiled_draws(task).lower(keys, unit)
 
 
 def draws_from_evaluate(
-    evaluate_unit: Callable[[jax.Array, jax.Array], Any],
+    evaluate_unit: Callable[[jax.Array, jax.Array], Any], batch: int | None = None
 ) -> Callable[[jax.Array, jax.Array], dict[str, Any]]:
     """`compiled_draws`'s contract from a whole evaluation `(key, unit) -> (fitness, aux)`, one
-    call per key (the multi-device path, whose evaluation is already sharded)."""
+    call per key (the multi-device path, whose evaluation is already sharded). `batch`: the
+    evaluation's batch (its population); fewer designs are padded to it with copies of the
+    first, whose results are dropped."""
 
     def draws(keys, unit):
+        num = unit.shape[0]
+        if batch is not None and num < batch:
+            unit = jnp.concatenate([unit, jnp.repeat(unit[:1], batch - num, axis=0)])
         aux = [parallel.to_host(evaluate_unit(k, unit)[1]) for k in keys]
-        out = {k: np.asarray(aux[0][k]) for k in ("runtime_s", "stress_index", "sane")}
-        out["compensation_rate"] = np.stack([a["compensation_rate"] for a in aux], -1)
+        out = {k: np.asarray(aux[0][k])[:num] for k in ("runtime_s", "stress_index", "sane")}
+        out["compensation_rate"] = np.stack([a["compensation_rate"][:num] for a in aux], -1)
         return out
 
     return draws
@@ -203,16 +213,17 @@ def reselect(
     The optimizer's best-so-far is the best of every generation's noisy estimate, each on its
     own draw of `num_compensation_grasps` grasps, so it is biased: near the target it is
     typically a design that was lucky on its draw (on the default task on an H100: 99.05 % on
-    its generation's draw, 98.87 % on generation 0's). Here the run's `population` best distinct
-    candidates by fitness (the initial design among them) are evaluated again, one batch on
-    each of `task.optimize.reselect_draws` draws that no generation used, and the design with the
-    lowest joint objective on the pooled compensation rate is the final one.
+    its generation's draw, 98.87 % on generation 0's). Here the run's `reselect_size(task)` best
+    distinct candidates by fitness (the initial design among them) are evaluated again, one
+    batch on each of `task.optimize.reselect_draws` draws that no generation used, and the
+    design with the lowest joint objective on the pooled compensation rate is the final one.
 
     Args:
       task: the task.
       evaluate_draws: `(keys (K,), unit (B, n)) -> {"compensation_rate": (B, K), "runtime_s",
-        "stress_index", "sane": (B,)}`: `compiled_draws(task)` (all draws in one batch, without
-        the grid), or `draws_from_evaluate` of the optimizer's evaluation.
+        "stress_index", "sane": (B,)}` with B = `reselect_size(task)`: `compiled_draws(task)`
+        (all draws in one batch, without the grid), or `draws_from_evaluate` of the optimizer's
+        evaluation.
       history: the run's generation records.
       x0: (n,) the initial design in unit space.
 
@@ -225,22 +236,22 @@ def reselect(
     draws = task.optimize.reselect_draws
     if not history or draws == 0:
         return None
-    pop = population(task)
+    size = reselect_size(task)
     units = np.concatenate([np.asarray(r.unit_params, np.float32) for r in history])
     fit = np.concatenate([np.asarray(r.fitness, np.float64) for r in history])
     gens = np.concatenate([np.full(len(r.fitness), int(r.generation)) for r in history])
     order = np.argsort(np.where(np.isfinite(fit), fit, np.inf), kind="stable")
     picked, seen = [], {np.asarray(x0, np.float32).tobytes()}
     for i in order:
-        if len(picked) == pop - 1:
+        if len(picked) == size - 1:
             break
         if units[i].tobytes() not in seen:
             seen.add(units[i].tobytes())
             picked.append(int(i))
     cands = np.concatenate([np.asarray(x0, np.float32)[None], units[picked]])
     num = len(cands)
-    # pad to the population: the batch shape of the generations' evaluation
-    batch = np.concatenate([cands, np.repeat(cands[:1], pop - num, axis=0)])
+    # pad to the batch that `lower_draws` compiles for
+    batch = np.concatenate([cands, np.repeat(cands[:1], size - num, axis=0)])
     keys = jax.random.split(
         jax.random.fold_in(jax.random.key(task.optimize.seed), RESELECT_TAG), draws
     )
@@ -699,7 +710,7 @@ def _run(
             _, evaluate_unit = parallel.sharded_compiled(objective, task.optimize, mesh)
         if res.history and task.optimize.reselect_draws:
             print(
-                f"re-selecting the final design: the best {population(task)} candidates on "
+                f"re-selecting the final design: the best {reselect_size(task)} candidates on "
                 f"{task.optimize.reselect_draws} fresh vision-error draws...",
                 flush=True,
             )
@@ -710,7 +721,11 @@ def _run(
             )
         # Single device: all draws in one batch, without the grid (half the rollouts);
         # several: the already sharded evaluation, once per draw.
-        draws = compiled_draws(task) if mesh is None else draws_from_evaluate(evaluate_unit)
+        draws = (
+            compiled_draws(task)
+            if mesh is None
+            else draws_from_evaluate(evaluate_unit, batch=population(task))
+        )
         chosen = reselect(task, draws, res.history, x0)
         best_unit = res.best_unit if chosen is None else chosen["unit"]
         t_reselect = time.perf_counter()

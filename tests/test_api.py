@@ -387,6 +387,21 @@ def test_reselection_drops_the_lucky_best_so_far(task):
     assert len(set(seen_keys)) == 40 and not gen_keys & set(seen_keys)
     off = dataclasses.replace(t, optimize=dataclasses.replace(t.optimize, reselect_draws=0))
     assert workflow.reselect(off, workflow.draws_from_evaluate(evaluate_unit), history, x0) is None
+    # fewer candidates: the best by fitness (the lucky 0.1) and x0, in a batch of that size,
+    # padded to the evaluation's population where it needs one (the multi-device path)
+    two = dataclasses.replace(t, optimize=dataclasses.replace(t.optimize, reselect_candidates=2))
+    assert workflow.reselect_size(two) == 2 and workflow.reselect_size(t) == 4  # <= population
+    shapes = []
+
+    def evaluate_pop(key, unit):
+        shapes.append(np.shape(unit))
+        return evaluate_unit(key, unit)
+
+    small = workflow.reselect(two, workflow.draws_from_evaluate(evaluate_pop, batch=4), history, x0)
+    assert small["candidates"] == 2 and small["generation"] == 0
+    np.testing.assert_allclose(small["unit"], [0.1, 0.0])  # the lucky one beats x0's rate
+    assert small["compensation_rate"] == pytest.approx(true[0.1], abs=0.005)
+    assert set(shapes) == {(4, 2)} and len(shapes) == 40
 
 
 def test_engine_impl_resolution_on_cpu():

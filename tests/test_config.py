@@ -44,6 +44,10 @@ def test_file_and_dotted_overrides(tmp_path):
         ("[align]\ntarget_rate = 1.5\n", "align.target_rate"),
         ("[sim]\nimpratio = nan\n", "sim.impratio"),
         (
+            "[optimize]\nreselect_candidates = 1\n",
+            r"optimize.reselect_candidates = 1 is out of range: allowed \[2, 100000\]",
+        ),
+        (
             "[vision]\nruntime_backend = 'gpu'\n",
             r"vision.runtime_backend = 'gpu' is not allowed: choose one of \['opencv', 'jax'\]",
         ),
