@@ -119,6 +119,15 @@ def _jsonable(x: Any) -> Any:
     return str(x)
 
 
+def checkpoint_history(run: Path) -> dict[str, Any]:
+    """A `mjxgrip run` folder's checkpoint history: {leaf name: array with a leading generation
+    axis}, e.g. ".unit_params" (G, pop, n), ".fitness" (G, pop), ".aux['sim_failure_rate']"."""
+    from mjxgrip import optimize  # noqa: PLC0415
+
+    header, arrays = optimize._read_checkpoint(Path(run) / "checkpoint.npz")
+    return {n: arrays[f"history_{i:03d}"] for i, n in enumerate(header["history_names"])}
+
+
 def run_folder_args(argv=None) -> tuple[Path, dict[str, Any], Any, str]:
     """The command line of a script that reads a `mjxgrip run` folder: `RUN_DIR [--out FILE]`.
 

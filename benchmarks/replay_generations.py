@@ -26,6 +26,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from benchmarks.common import checkpoint_history
 from mjxgrip import api, config, optimize, workflow
 
 
@@ -36,12 +37,11 @@ def load_history(run_dir: Path, meta: dict) -> dict[str, np.ndarray]:
     Raises:
       ValueError: the run is not of the task given (`meta`, `optimize._run_meta`'s).
     """
-    header, arrays = optimize._read_checkpoint(run_dir / "checkpoint.npz")
-    if header["meta"] != meta:
-        diff = optimize._differences(header["meta"], meta)
+    stored = optimize._read_checkpoint(run_dir / "checkpoint.npz", arrays=False)[0]["meta"]
+    if stored != meta:
+        diff = optimize._differences(stored, meta)
         raise ValueError(f"{run_dir} is a run of another task (differs in {diff}): see --preset")
-    names = header["history_names"]
-    hist = {n: arrays[f"history_{i:03d}"] for i, n in enumerate(names)}
+    hist = checkpoint_history(run_dir)
     timing = json.loads((run_dir / "optimization.json").read_text())["timing"]
     return {
         "generation": hist[".generation"],

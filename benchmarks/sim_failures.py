@@ -21,8 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import emit, record, run_folder_args
-from mjxgrip import grasp, optimize, scene, workflow
+from benchmarks.common import checkpoint_history, emit, record, run_folder_args
+from mjxgrip import grasp, scene, workflow
 
 STEPS = {
     "default": {},
@@ -38,8 +38,7 @@ STEPS = {
 
 def _candidates(run: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Unit parameters (N, n) and metrics {name: (N,)} of every candidate of a run."""
-    header, arrays = optimize._read_checkpoint(run / "checkpoint.npz")
-    hist = {n: arrays[f"history_{i:03d}"] for i, n in enumerate(header["history_names"])}
+    hist = checkpoint_history(run)
     unit = hist[".unit_params"].reshape(-1, hist[".unit_params"].shape[-1])
     aux = {
         n[len(".aux['") : -2]: v.reshape(unit.shape[0], *v.shape[2:])
