@@ -48,7 +48,7 @@ def main(argv=None) -> int:
 
     sc = scene.build_scene(task)
     mx = grasp.put_model(sc.model, "warp")
-    perts, shape = grasp.grid_perturbations(task.perturb)
+    perts, _ = grasp.grid_perturbations(task.perturb)
     bm, axes = scene.apply_designs_mjx(mx, sc, design.finger)
     fm, flat, _ = grasp.flatten_worlds(bm, axes, jnp.asarray(perts, jnp.float32))
     data = grasp.make_template_data(sc.model, "warp", flat.shape[0])

@@ -1,5 +1,5 @@
-"""Replay the generations of finished default-task runs on one machine: is a generation's time a
-function of its designs, or of the machine's state when it ran?
+"""Replay the generations of finished runs (of the default task, or of `--preset`) on one
+machine: is a generation's time a function of its designs, or of the machine's state when it ran?
 
 Each run's report folder (`MJXGRIP_BENCH_REPORT` of `benchmarks.run -f workflow_default`) holds
 its checkpoint, whose history has every generation's candidates. This evaluates the candidates
