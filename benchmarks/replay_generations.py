@@ -44,7 +44,6 @@ def load_history(run_dir: Path, meta: dict) -> dict[str, np.ndarray]:
     hist = checkpoint_history(run_dir)
     timing = json.loads((run_dir / "optimization.json").read_text())["timing"]
     return {
-        "generation": hist[".generation"],
         "unit_params": hist[".unit_params"],
         "fitness": hist[".fitness"],
         "seconds": np.asarray(timing["generation_s_this_session"]),
@@ -55,7 +54,7 @@ def chosen_rank(
     run_dir: Path, hist: dict[str, np.ndarray], x0: np.ndarray, task: config.TaskSpec
 ) -> dict | None:
     """Where the re-selection's choice stood among its candidates (the run's best distinct
-    designs by fitness, in `workflow.reselect`'s order): 0 = the initial design, 1 = the
+    designs by fitness, `workflow.best_distinct`): 0 = the initial design, 1 = the
     optimizer's best-so-far. The choice is the candidate whose design is the report's final
     one (fitness alone is ambiguous: equal runtimes and rates tie)."""
     rep = json.loads((run_dir / "report.json").read_text())
@@ -68,15 +67,7 @@ def chosen_rank(
     final = rep["final"]["design"]
     units = hist["unit_params"].reshape(-1, hist["unit_params"].shape[-1])
     fit = hist["fitness"].reshape(-1).astype(np.float64)
-    order = np.argsort(np.where(np.isfinite(fit), fit, np.inf), kind="stable")
-    seen, rank = {np.asarray(x0, np.float32).tobytes()}, 0
-    for i in order:
-        if units[i].tobytes() in seen:
-            continue
-        seen.add(units[i].tobytes())
-        rank += 1
-        if rank >= sel["candidates"]:
-            break
+    for rank, i in enumerate(workflow.best_distinct(units, fit, x0, sel["candidates"] - 1), 1):
         d = workflow._design_dict(workflow._unit_to_design_host(units[i][None], task), task)
         if all(
             np.isclose(d[k], v, rtol=1e-5, atol=1e-6)
@@ -136,7 +127,7 @@ def main(argv=None) -> int:
             for g in gens:
                 k_eval = optimize.generation_keys(key, g)[1]
                 for name, h in hists.items():
-                    if g >= len(h["generation"]):
+                    if g >= len(h["unit_params"]):
                         continue
                     t0 = time.perf_counter()
                     fit, _ = evaluate(k_eval, jax.numpy.asarray(h["unit_params"][g]))

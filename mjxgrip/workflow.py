@@ -202,6 +202,27 @@ def draws_from_evaluate(
     return draws
 
 
+def best_distinct(units: np.ndarray, fitness: np.ndarray, x0: np.ndarray, num: int) -> list[int]:
+    """Indices of the `num` best candidates by fitness (non-finite last, ties in order), each
+    design once and none equal to `x0`: the re-selection's candidates besides the initial design.
+
+    Args:
+      units: (N, n) every evaluated candidate in unit space (float32).
+      fitness: (N,) their fitness.
+      x0: (n,) the initial design in unit space.
+      num: how many to pick at most.
+    """
+    order = np.argsort(np.where(np.isfinite(fitness), fitness, np.inf), kind="stable")
+    picked, seen = [], {np.asarray(x0, np.float32).tobytes()}
+    for i in order:
+        if len(picked) == num:
+            break
+        if units[i].tobytes() not in seen:
+            seen.add(units[i].tobytes())
+            picked.append(int(i))
+    return picked
+
+
 def reselect(
     task: TaskSpec,
     evaluate_draws: Callable[[jax.Array, jax.Array], Any],
@@ -240,14 +261,7 @@ def reselect(
     units = np.concatenate([np.asarray(r.unit_params, np.float32) for r in history])
     fit = np.concatenate([np.asarray(r.fitness, np.float64) for r in history])
     gens = np.concatenate([np.full(len(r.fitness), int(r.generation)) for r in history])
-    order = np.argsort(np.where(np.isfinite(fit), fit, np.inf), kind="stable")
-    picked, seen = [], {np.asarray(x0, np.float32).tobytes()}
-    for i in order:
-        if len(picked) == size - 1:
-            break
-        if units[i].tobytes() not in seen:
-            seen.add(units[i].tobytes())
-            picked.append(int(i))
+    picked = best_distinct(units, fit, x0, size - 1)
     cands = np.concatenate([np.asarray(x0, np.float32)[None], units[picked]])
     num = len(cands)
     # pad to the batch that `lower_draws` compiles for
