@@ -76,21 +76,25 @@ _STAGES = {
 @contextlib.contextmanager
 def _watch_compiles(t0: float):
     """Record every trace, lowering and XLA compile in the block (seconds, when it ended since
-    t0, on which thread) and every persistent-cache hit, printed as they happen (those of
-    0.3 s or more); yields the list of records."""
+    t0, on which thread; a main-thread compile for the default device, i.e. not host work under
+    `jax.default_device`, also with its name) and every persistent-cache hit, printed as they
+    happen (those of 0.3 s or more); yields the list of records."""
     import threading
 
     from jax import monitoring
 
     seen: list[dict] = []
 
-    def on_duration(event, duration, **_):
+    def on_duration(event, duration, fun_name="", **_):
         stage = _STAGES.get(event)
         if stage is None:
             return
         at = time.perf_counter() - t0
         thread = threading.current_thread().name
         seen.append({f"{stage}_s": duration, "at_s": at, "thread": thread})
+        main = threading.current_thread() is threading.main_thread()
+        if stage == "compile" and main and jax.config.jax_default_device is None:
+            seen[-1]["device_compile"] = fun_name
         if duration >= 0.3:
             print(f"  [{stage} {duration:.1f} s, done at {at:.1f} s, {thread}]", flush=True)
 
@@ -278,6 +282,11 @@ def bench_workflow(size: str) -> list[dict]:
                 if c.get("cache_hit") or max(c.get(f"{s}_s", 0.0) for s in _STAGES.values()) >= 0.3
             ],
             xla_cache_hits=sum(1 for c in compiles if c.get("cache_hit")),
+            # eager device operations and programs compiled on the main thread (none expected:
+            # tests/test_api.py::test_workflow_compiles_nothing_for_the_device_on_its_main_thread)
+            main_thread_device_compiles=[
+                c["device_compile"] for c in compiles if "device_compile" in c
+            ],
         )
     ]
 

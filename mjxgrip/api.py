@@ -357,9 +357,10 @@ def _task_context(task: TaskSpec) -> TaskContext:
 def initial_design(task: TaskSpec) -> Design:
     """The task's initial design (finger from `task.finger`, step from `task.vision`), batch 1."""
     f = geometry.FingerParams.from_spec(task.finger)
-    f = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32)[None], f)
-    v = VisionParams(jnp.full((1,), math.radians(task.vision.theta_step_deg), jnp.float32))
-    return Design(f, v)
+    f = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32)[None], f)
+    v = VisionParams(np.full((1,), math.radians(task.vision.theta_step_deg), np.float32))
+    # built on the host and transferred as one tree: no eager device operation to compile
+    return jax.device_put(Design(f, v))
 
 
 def check_design(design: Design, task: TaskSpec) -> None:

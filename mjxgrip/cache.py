@@ -36,7 +36,6 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 log = logging.getLogger("mjxgrip")
@@ -137,7 +136,8 @@ def _read(path: Path, expect: dict[str, Any]) -> tuple[Any, Any, dict[str, Any]]
         key = stored["key"]
         if any(key.get(k) != v for k, v in expect.items()):
             raise ValueError("its key differs from this task's")
-        arrays = {k: jnp.asarray(z[k]) for k in names}
+        # transfers: `jnp.asarray` of a NumPy array compiles a program per shape (on a GPU)
+        arrays = {k: jax.device_put(z[k]) for k in names}
     table = vision.VisionTable(**arrays, **{k: stored["table"][k] for k in static})
     return table, vision.runtime_model_from_dict(stored["runtime_model"]), stored
 

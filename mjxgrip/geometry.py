@@ -216,11 +216,13 @@ class FingerParams(NamedTuple):
 
     @classmethod
     def from_spec(cls, spec: FingerSpec) -> FingerParams:
-        """The nominal parameters of a `FingerSpec` (mm, deg, N) as scalar float32 arrays (SI)."""
+        """The nominal parameters of a `FingerSpec` (mm, deg, N) as scalar float32 NumPy arrays
+        (SI): host constants, so that building them runs nothing on a device (on a GPU every
+        eager jnp operation is compiled on its own) and a trace takes them as constants."""
         values = {}
         for field in FINGER_FIELDS:
             key, factor, _ = _SPEC_KEYS[field]
-            values[field] = jnp.asarray(getattr(spec, key) / factor, dtype=jnp.float32)
+            values[field] = np.asarray(getattr(spec, key) / factor, dtype=np.float32)
         return cls(**values)
 
     def to_spec_dict(self, cut: str | None = None) -> dict[str, Any]:

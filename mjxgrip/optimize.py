@@ -68,7 +68,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxgrip.config import ConfigError, OptimizeSpec, TaskSpec, task_to_dict
-from mjxgrip.parallel import host_jit
+from mjxgrip.parallel import host_jit, host_keys
 
 log = logging.getLogger("mjxgrip")
 
@@ -82,6 +82,7 @@ __all__ = [
     "bound_transform",
     "bound_transform_inverse",
     "generation_keys",
+    "run_keys",
     "init_state",
     "generation_step",
     "run_generations",
@@ -192,8 +193,14 @@ def _es_params(strategy, spec: OptimizeSpec):
 
 def _canonical(tree):
     # Strong (non-weak) dtypes so that a fresh state, a stepped state and a state loaded from a
-    # checkpoint have identical avals: one trace of the jitted step serves all of them.
-    return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
+    # checkpoint have identical avals: one trace of the jitted step serves all of them. NumPy
+    # values (strong already) are transferred: `jnp.asarray` of one compiles a program per shape.
+    def strong(x):
+        if isinstance(x, np.ndarray | np.generic):
+            return jax.device_put(x)
+        return jnp.asarray(x, dtype=jnp.asarray(x).dtype)
+
+    return jax.tree.map(strong, tree)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -249,6 +256,19 @@ def generation_keys(key: jax.Array, generation) -> tuple[jax.Array, jax.Array, j
     """The (ask, evaluate, tell) keys of one generation: `split(fold_in(key, generation), 3)`."""
     k_ask, k_eval, k_tell = jax.random.split(jax.random.fold_in(key, generation), 3)
     return k_ask, k_eval, k_tell
+
+
+def _run_keys(seed: int, generation: int) -> tuple[jax.Array, jax.Array]:
+    key = jax.random.key(seed)
+    return key, generation_keys(key, generation)[1]
+
+
+def run_keys(seed: int, generation: int = 0) -> tuple[jax.Array, jax.Array]:
+    """`(jax.random.key(seed), generation_keys(that key, generation)[1])`: a run's key and the
+    key of its evaluation at `generation`, on the default device, computed on the host
+    (`parallel.host_keys`: eagerly they are six device programs, each compiled on its own on
+    a GPU). The same bits as those calls."""
+    return host_keys(_run_keys, seed, generation)
 
 
 def _concrete(x) -> np.ndarray | None:
@@ -973,7 +993,7 @@ def run_workflow(
     meta = _run_meta(task, x0, names)
     paths = {"checkpoint": str(ckpt)}
 
-    key = jax.random.key(spec.seed)
+    key, eval_key0 = run_keys(spec.seed)
     state = init_state(key, x0, spec=spec)
     if mesh is None:
         step, evaluate_once = compiled(evaluate, spec)
@@ -1002,7 +1022,7 @@ def run_workflow(
 
     start = int(host(state.generation))
     # Initial design, with generation 0's evaluation key (common random numbers with it).
-    init_args = (generation_keys(key, 0)[1], jnp.asarray(x0)[None, :])
+    init_args = (eval_key0, jax.device_put(x0[None, :]))
     pool = ThreadPoolExecutor(2, thread_name_prefix="mjxgrip-compile")
     init_ready = _compile_ahead(pool, evaluate_once, init_args)
     step_ready = _compile_ahead(pool, step, (key, state)) if start < spec.num_generations else None

@@ -688,6 +688,23 @@ def host_jit(fn: Callable, **jit_kwargs) -> Callable:
     return run
 
 
+@functools.cache
+def _key_data_program(fn: Callable[..., Any]) -> Callable[[tuple], Any]:
+    return host_jit(lambda args: jax.tree.map(jax.random.key_data, fn(*args)), static_argnums=0)
+
+
+def host_keys(fn: Callable[..., Any], *args: Any) -> Any:
+    """`fn(*args)`, PRNG keys (any pytree of key arrays) made from hashable host arguments
+    (seeds, counts, tags), computed in one CPU program and put on the default device.
+
+    The same bits as calling `fn(*args)` directly; but op by op its key operations are eager
+    device programs, and on a GPU each is compiled on its own (tens of milliseconds each,
+    on the critical path of a run's start). Compiled once per `fn` and `args`.
+    """
+    data = _key_data_program(fn)(tuple(args))
+    return jax.tree.map(lambda d: jax.random.wrap_key_data(jax.device_put(d)), data)
+
+
 def to_host(tree: Any) -> Any:
     """Host (NumPy) copies of every array, also of global arrays spanning several processes.
 

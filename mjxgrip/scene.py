@@ -153,9 +153,11 @@ def build_mjcf(
     """The scene's MJCF (nominal finger design from `task.finger`; boxes, or `finger_meshes`)."""
     sim = task.sim
     params = geometry.FingerParams.from_spec(task.finger)
-    # one compiled call instead of ~30 eager ops (each its own compile on a GPU)
-    boxes = jax.jit(geometry.finger_boxes, static_argnums=1)(params, task.finger.cut)
-    boxes = jax.tree_util.tree_map(np.asarray, boxes)
+    # One CPU program instead of ~30 eager ops, each compiled on its own on a GPU. On the host
+    # also because `api.task_context` builds the scene under `jax.ensure_compile_time_eval`,
+    # whose constant folding runs the trace's constant operations eagerly: on the default
+    # device they were 11 more GPU compiles.
+    boxes = host_jit(geometry.finger_boxes, static_argnums=1)(params, task.finger.cut)
     opening = float(params.jawdist) + float(params.stroke)
     length = float(params.length)
 

@@ -177,8 +177,8 @@ def lower_draws(task: TaskSpec) -> jax.stages.Lowered:
     """`compiled_draws(task)` traced for the re-selection's shapes (`reselect`'s keys and its
     batch, `reselect_size`): the workflow traces it before the generations and compiles it in
     the background while they run, so that the re-selection's call runs without compiling."""
-    keys = jax.random.split(jax.random.key(0), task.optimize.reselect_draws)
-    unit = jnp.zeros((reselect_size(task), len(_space(task))), jnp.float32)
+    keys = jax.eval_shape(lambda: jax.random.split(jax.random.key(0), task.optimize.reselect_draws))
+    unit = jax.ShapeDtypeStruct((reselect_size(task), len(_space(task))), jnp.float32)
     return compiled_draws(task).lower(keys, unit)
 
 
@@ -221,6 +221,11 @@ def best_distinct(units: np.ndarray, fitness: np.ndarray, x0: np.ndarray, num: i
             seen.add(units[i].tobytes())
             picked.append(int(i))
     return picked
+
+
+def _reselect_keys(seed: int, draws: int) -> jax.Array:
+    """The re-selection's `draws` keys, which no generation uses (`RESELECT_TAG`)."""
+    return jax.random.split(jax.random.fold_in(jax.random.key(seed), RESELECT_TAG), draws)
 
 
 def reselect(
@@ -266,10 +271,8 @@ def reselect(
     num = len(cands)
     # pad to the batch that `lower_draws` compiles for
     batch = np.concatenate([cands, np.repeat(cands[:1], size - num, axis=0)])
-    keys = jax.random.split(
-        jax.random.fold_in(jax.random.key(task.optimize.seed), RESELECT_TAG), draws
-    )
-    aux = parallel.to_host(evaluate_draws(keys, jnp.asarray(batch)))
+    keys = parallel.host_keys(_reselect_keys, task.optimize.seed, draws)
+    aux = parallel.to_host(evaluate_draws(keys, jax.device_put(batch)))
     per_draw = np.asarray(aux["compensation_rate"], np.float64)[:num]  # (num, draws)
     rates = list(per_draw.T)
     comp = per_draw.mean(-1)
@@ -747,7 +750,7 @@ def _run(
         init_design, final_design = _design_dict(init, task), _design_dict(best, task)
         # The final design on generation 0's draw, the key of the initial evaluation
         # (run_workflow's, of the same unit-space design), whose metrics are the initial ones.
-        eval_key = optimize.generation_keys(jax.random.key(task.optimize.seed), 0)[1]
+        eval_key = optimize.run_keys(task.optimize.seed)[1]
         if figs:
             host = parallel.to_host((best, eval_key))
             fig1_data = figs.submit(_figure_job, stage_s, "fig1", _fig1_data, task, table, *host)
@@ -758,9 +761,8 @@ def _run(
             fig3_plot = figs.submit(
                 _figure_job, stage_s, "fig3_plot", _fig3_when_ready, out, task, fig3_rows, steps
             )
-        final_m = api.Metrics(
-            **parallel.to_host(evaluate_unit(eval_key, jnp.asarray(best_unit)[None])[1])
-        )
+        final_unit = jax.device_put(np.asarray(best_unit, np.float32)[None])
+        final_m = api.Metrics(**parallel.to_host(evaluate_unit(eval_key, final_unit)[1]))
         init_m = api.Metrics(**{k: np.asarray(v)[None] for k, v in res.initial["aux"].items()})
         t_eval = time.perf_counter()
         fig_inputs = (fig1_data.result(), fig3_plot.result()) if figs else None

@@ -7,6 +7,8 @@ import gc
 import importlib.util
 import json
 import math
+import subprocess
+import sys
 import threading
 
 import jax
@@ -309,6 +311,55 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     assert rep2["vision_state"]["runtime_model"] == rep["vision_state"]["runtime_model"]
     assert rep2["final"]["design"] == rep["final"]["design"]
     assert rep2["final"]["metrics"] == rep["final"]["metrics"]
+
+
+# The child of the test below: the smoke task's whole workflow (C engine, one generation, the
+# re-selection), recording every XLA compile for the default device on the main thread.
+_MAIN_THREAD_COMPILES = r"""
+import json, sys, threading
+import jax
+from jax import monitoring
+from mjxgrip import config, workflow
+
+seen = []
+
+def on_compile(event, duration, fun_name="", **_):
+    # host work runs under jax.default_device(cpu) (parallel.host_jit): not counted
+    if (
+        event == "/jax/core/compile/backend_compile_duration"
+        and threading.current_thread() is threading.main_thread()
+        and jax.config.jax_default_device is None
+    ):
+        seen.append(fun_name)
+
+monitoring.register_event_duration_secs_listener(on_compile)
+task = config.load_task("smoke", ["optimize.num_generations=1"])
+rep = workflow.run(task, sys.argv[1], progress=False, preset_given=True, optimize_always=True)
+print("RESULT " + json.dumps({
+    "compiles": seen,
+    "optimized": rep["decision"]["optimized"],
+    "reselected": rep["final"]["reselection"] is not None,
+}))
+"""
+
+
+def test_workflow_compiles_nothing_for_the_device_on_its_main_thread(tmp_path):
+    """`mjxgrip run` compiles its device programs ahead, in its pool threads, and runs no eager
+    jnp operation on the device from its main thread: on a GPU each such operation is a
+    program compiled on its own (tens of ms each; 29 of them at the start, re-selection and
+    final evaluation until 2026-12-22). A fresh process, since a compiled operation is cached
+    for the rest of the process."""
+    proc = subprocess.run(
+        [sys.executable, "-c", _MAIN_THREAD_COMPILES, str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+    r = json.loads(line[len("RESULT ") :])
+    assert r["optimized"] and r["reselected"]
+    assert r["compiles"] == [], r["compiles"]
 
 
 def test_compensation_draws_equal_evaluate_batch_per_key(task, evaluate):

@@ -513,6 +513,22 @@ def test_init_state_on_the_host_equals_the_traced_one():
             assert np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
 
 
+def test_run_keys_on_the_host_equal_the_eager_ones():
+    """`run_keys` (one CPU program, `parallel.host_keys`) gives the same bits as `jax.random.key`
+    and `generation_keys` op by op, as key arrays on the default device; seeds over the whole
+    allowed range."""
+    for seed, gen in ((0, 0), (7, 3), (2**31, 0), (2**32 - 1, 29)):
+        key, k_eval = mo.run_keys(seed, gen)
+        ref = jax.random.key(seed)
+        for a, b in ((key, ref), (k_eval, mo.generation_keys(ref, gen)[1])):
+            assert a.dtype == b.dtype and a.shape == b.shape
+            assert a.devices() == {jax.devices()[0]}
+            assert np.array_equal(jax.random.key_data(a), jax.random.key_data(b)), (seed, gen)
+    assert not np.array_equal(
+        jax.random.key_data(mo.run_keys(7, 3)[1]), jax.random.key_data(mo.run_keys(7, 4)[1])
+    )
+
+
 def test_workflow_stops_when_the_initial_design_compensates(tmp_path):
     x0 = np.array([0.1, 0.9, 0.7], np.float32)  # fine vision, strong fingers
     res = mo.run_workflow(_task(), tmp_path, evaluate=_design_problem, x0=x0, progress=False)
