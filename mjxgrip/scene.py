@@ -156,7 +156,7 @@ def build_mjcf(
     # One CPU program instead of ~30 eager ops, each compiled on its own on a GPU. On the host
     # also because `api.task_context` builds the scene under `jax.ensure_compile_time_eval`,
     # whose constant folding runs the trace's constant operations eagerly: on the default
-    # device they were 11 more GPU compiles.
+    # device they were 12 more GPU compiles.
     boxes = host_jit(geometry.finger_boxes, static_argnums=1)(params, task.finger.cut)
     opening = float(params.jawdist) + float(params.stroke)
     length = float(params.length)

@@ -380,7 +380,7 @@ def runtime_model_to_dict(model: RuntimeModel) -> dict:
 
 def runtime_model_from_dict(d: dict) -> RuntimeModel:
     """Inverse of `runtime_model_to_dict` (e.g. from a vision report's JSON)."""
-    # transfers of host values (an eager `jnp.asarray` is a compile per call site on a GPU)
+    # transfers of host values (an eager `jnp.asarray` compiles a program of its own on a GPU)
     return RuntimeModel(
         intercept_s=jax.device_put(np.float32(d["intercept_s"])),
         per_template_s=jax.device_put(np.float32(d["per_template_s"])),
