@@ -346,9 +346,9 @@ print("RESULT " + json.dumps({
 def test_workflow_compiles_nothing_for_the_device_on_its_main_thread(tmp_path):
     """`mjxgrip run` compiles its device programs ahead, in its pool threads, and runs no eager
     jnp operation on the device from its main thread: on a GPU each such operation is a
-    program compiled on its own (tens of ms each; 29 of them at the start, re-selection and
-    final evaluation until 2026-12-22). A fresh process, since a compiled operation is cached
-    for the rest of the process."""
+    program compiled on its own (tens of ms each; until 2026-12-22 there were 29, all but one
+    before the first generation). A fresh process, since a compiled operation is cached for
+    the rest of the process."""
     proc = subprocess.run(
         [sys.executable, "-c", _MAIN_THREAD_COMPILES, str(tmp_path)],
         capture_output=True,

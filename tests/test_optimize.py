@@ -20,6 +20,7 @@ from cma.transformations import BoxConstraintsLinQuadTransformation
 from jax import monitoring
 
 from mjxgrip import optimize as mo
+from mjxgrip import parallel
 from mjxgrip.config import AlignSpec, ConfigError, OptimizeSpec, TaskSpec
 
 # ---------------------------------------------------------------------------------------------
@@ -527,6 +528,14 @@ def test_run_keys_on_the_host_equal_the_eager_ones():
     assert not np.array_equal(
         jax.random.key_data(mo.run_keys(7, 3)[1]), jax.random.key_data(mo.run_keys(7, 4)[1])
     )
+
+    # any pytree of key arrays, e.g. the re-selection's split of a folded key
+    def draws(seed, n):
+        return {"k": jax.random.split(jax.random.fold_in(jax.random.key(seed), 9), n)}
+
+    got, want = parallel.host_keys(draws, 11, 3), draws(11, 3)
+    assert got["k"].shape == (3,) and got["k"].dtype == want["k"].dtype
+    assert np.array_equal(jax.random.key_data(got["k"]), jax.random.key_data(want["k"]))
 
 
 def test_workflow_stops_when_the_initial_design_compensates(tmp_path):
