@@ -37,9 +37,7 @@ def load_history(run_dir: Path, meta: dict) -> dict[str, np.ndarray]:
     Raises:
       ValueError: the run is not of the task given (`meta`, `optimize._run_meta`'s).
     """
-    stored = optimize._read_checkpoint(run_dir / "checkpoint.npz", arrays=False)[0]["meta"]
-    if stored != meta:
-        diff = optimize._differences(stored, meta)
+    if diff := optimize.checkpoint_differences(run_dir / "checkpoint.npz", meta):
         raise ValueError(f"{run_dir} is a run of another task (differs in {diff}): see --preset")
     hist = checkpoint_history(run_dir)
     timing = json.loads((run_dir / "optimization.json").read_text())["timing"]
@@ -91,7 +89,6 @@ def main(argv=None) -> int:
     enable_compilation_cache()
     task = config.load_task(args.preset, [])
     spec = task.optimize
-    key = jax.random.key(spec.seed)
     x0 = workflow.design_to_unit(api.initial_design(task), task)
     names = [n for n, _, _ in workflow._space(task)]
     meta = optimize._run_meta(task, x0, names)  # as run_workflow checks a resumed run
@@ -116,21 +113,19 @@ def main(argv=None) -> int:
         first = next(iter(hists.values()))
         t0 = time.perf_counter()
         jax.block_until_ready(
-            evaluate(
-                optimize.generation_keys(key, 0)[1], jax.numpy.asarray(first["unit_params"][0])
-            )
+            evaluate(optimize.run_keys(spec.seed, 0)[1], jax.device_put(first["unit_params"][0]))
         )
         row = {"warmup_s": time.perf_counter() - t0}
         print(json.dumps(row), flush=True)
         out.write(json.dumps(row) + "\n")
         for rnd in range(args.rounds):
             for g in gens:
-                k_eval = optimize.generation_keys(key, g)[1]
+                k_eval = optimize.run_keys(spec.seed, g)[1]
                 for name, h in hists.items():
                     if g >= len(h["unit_params"]):
                         continue
                     t0 = time.perf_counter()
-                    fit, _ = evaluate(k_eval, jax.numpy.asarray(h["unit_params"][g]))
+                    fit, _ = evaluate(k_eval, jax.device_put(h["unit_params"][g]))
                     fit = np.asarray(jax.block_until_ready(fit))
                     sec = time.perf_counter() - t0
                     # run_workflow dispatches one generation ahead, and a dispatch returns

@@ -781,6 +781,13 @@ def _differences(a: Any, b: Any, prefix: str = "") -> list[str]:
     return [] if a == b else [prefix.rstrip(".").removeprefix("config.")]
 
 
+def checkpoint_differences(path: Path, meta: dict[str, Any]) -> list[str]:
+    """Where the run that wrote the checkpoint at `path` differs from `meta` (`_run_meta`'s):
+    dotted names; [] for the same task, x0 and parameter names."""
+    stored = _read_checkpoint(path, arrays=False)[0]["meta"]
+    return [] if stored == meta else _differences(stored, meta)
+
+
 def _pareto_entries(history, target_rate) -> tuple[list[dict[str, Any]], dict[str, np.ndarray]]:
     if not history:
         return [], {}
@@ -1010,9 +1017,7 @@ def run_workflow(
     history: list[GenerationRecord] = []
     resumed_from = None
     if resume and ckpt.exists():
-        stored = _read_checkpoint(ckpt, arrays=False)[0]["meta"]
-        if stored != meta:
-            diff = _differences(stored, meta)
+        if diff := checkpoint_differences(ckpt, meta):
             raise ConfigError(
                 f"checkpoint {ckpt} was written by a different run (differs in {diff}); "
                 "remove it or run without --resume"

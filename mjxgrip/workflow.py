@@ -177,7 +177,7 @@ def lower_draws(task: TaskSpec) -> jax.stages.Lowered:
     """`compiled_draws(task)` traced for the re-selection's shapes (`reselect`'s keys and its
     batch, `reselect_size`): the workflow traces it before the generations and compiles it in
     the background while they run, so that the re-selection's call runs without compiling."""
-    keys = jax.eval_shape(lambda: jax.random.split(jax.random.key(0), task.optimize.reselect_draws))
+    keys = jax.eval_shape(functools.partial(_reselect_keys, 0, task.optimize.reselect_draws))
     unit = jax.ShapeDtypeStruct((reselect_size(task), len(_space(task))), jnp.float32)
     return compiled_draws(task).lower(keys, unit)
 
