@@ -158,36 +158,56 @@ class FingerSpec:
         _check_range("finger", "max_piece_vertices", self.max_piece_vertices, 8, 256)
 
 
+# The jaw servo's gains, the same for every design (mjxgrip/scene.py): a position loop critically
+# damped with the finger's mass; its damping is explicit, stable while kv dt / m < 2.
+JAW_SERVO_KP_N_M = 20000.0
+JAW_SERVO_KV_N_S_M = 63.0
+
+
 @dataclasses.dataclass(frozen=True)
 class SimSpec:
     """Physics and the grasp schedule (approach -> close -> lift -> hold)."""
 
-    timestep_s: float = 0.002
-    # Solver: 15 Newton iterations with 12 line-search steps are the fewest that kept all of 36
-    # hard perturbed grasps stable (10/6 blew up 1 in 8; 15/6 4 of 36). A lifted part creeps
-    # < 1 um over the hold with the elliptic cone even at impratio 1; impratio >= 4 diverged.
-    iterations: int = 15
-    ls_iterations: int = 12
+    # Contact model (docs/physics.md): rigid-body Coulomb friction is what real fingers obey, and
+    # MuJoCo's soft contacts creep under any tangential load. Measured on closed forms (lateral
+    # capture of a round boss by V-grooves, a part on a tilted plane, the wedge's holding force):
+    # the elliptic cone at impratio 100 removes the creep (a held lever drifts < 1 um over the
+    # hold; at impratio 1 its capture followed the frictionless groove mouth at any friction), and
+    # a 1 ms step with a 2 ms contact time constant keeps the contact stiff enough (0.34 mm
+    # penetration at 80 N on the 20 g lever) that outcomes do not depend on force or part mass.
+    # Newton stops at its tolerance (at most 9-15 iterations were used); the caps only bound the
+    # hardest steps.
+    timestep_s: float = 0.001
+    iterations: int = 50
+    ls_iterations: int = 20
     cone: str = "elliptic"
-    impratio: float = 1.0
-    # finger <-> part sliding friction; V walls at 45 deg centre the part for friction < 1, and
-    # 0.8 gave the cleanest capture map (0.5 produced 10 of 63 solver blow-ups at first contact)
-    friction_finger: float = 0.8
+    impratio: float = 100.0
+    # finger <-> part sliding friction (the finger's geoms set it alone: per-pair priority);
+    # printed plastic (PLA, PETG) on steel, dry: 0.3-0.45. A V-groove of half-angle alpha centres
+    # only while friction < cot(alpha), and its capture shrinks as friction grows.
+    friction_finger: float = 0.4
     friction_table: float = 0.3  # part <-> table sliding friction
     approach_s: float = 0.08
     close_s: float = 0.3
     lift_s: float = 0.3
     hold_s: float = 0.2
     lift_mm: float = 30.0
-    close_speed_mm_s: float = 100.0  # jaw closing speed (motor force against joint damping)
+    # jaw servo closing speed, the same for every force. Slow enough to be quasi-static: at 100
+    # mm/s the impact decided grasps near the capture boundary, so a 2 g and a 20 g lever agreed
+    # on 92 % of a grid's aligned flags (97 % at 50 mm/s, 99 % at 30 mm/s)
+    close_speed_mm_s: float = 50.0
     hand_mass_kg: float = 0.3  # the lifted hand (gravity-compensated by the lift servo)
     finger_mass_kg: float = 0.05  # each finger body (its geoms carry no mass)
     # contact time constant (damping ratio 1); >= 2 time steps for a stable integration
-    contact_timeconst_s: float = 0.004
+    contact_timeconst_s: float = 0.002
+    # contact impedance: 0.95 at first touch, contact_dmax at contact_width_mm penetration
+    contact_dmax: float = 0.99
+    contact_width_mm: float = 1.0
     tip_clearance_mm: float = 1.0  # finger tip height above the table while grasping
 
     def __post_init__(self):
-        _check_range("sim", "timestep_s", self.timestep_s, 1e-4, 0.01)
+        # the jaw servo's explicit damping is stable up to 1.5 ms (JAW_SERVO_KV_N_S_M)
+        _check_range("sim", "timestep_s", self.timestep_s, 1e-4, 0.0015)
         _check_range("sim", "iterations", self.iterations, 1, 100)
         _check_range("sim", "ls_iterations", self.ls_iterations, 1, 50)
         _check_choice("sim", "cone", self.cone, ("elliptic", "pyramidal"))
@@ -204,6 +224,15 @@ class SimSpec:
             "sim", "contact_timeconst_s", self.contact_timeconst_s, 2 * self.timestep_s, 1.0
         )
         _check_range("sim", "tip_clearance_mm", self.tip_clearance_mm, 0.0, 50.0)
+        lightest = 1.1 * JAW_SERVO_KV_N_S_M * self.timestep_s / 2.0
+        if self.finger_mass_kg < lightest:
+            raise ConfigError(
+                f"sim.finger_mass_kg = {self.finger_mass_kg!r} is out of range for sim.timestep_s"
+                f" = {self.timestep_s!r}: the jaw servo (damping {JAW_SERVO_KV_N_S_M} N s/m) is "
+                f"stable only from {lightest:.4g} kg; allowed [{lightest:.4g}, 10.0]"
+            )
+        _check_range("sim", "contact_dmax", self.contact_dmax, 0.95, 0.9999)
+        _check_range("sim", "contact_width_mm", self.contact_width_mm, 1e-3, 10.0)
 
 
 @dataclasses.dataclass(frozen=True)

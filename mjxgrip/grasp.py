@@ -48,6 +48,8 @@ __all__ = [
     "sample_perturbations",
     "control_schedule",
     "initial_qpos",
+    "part_reach",
+    "jaw_start_m",
     "simulate_c",
     "c_warnings",
     "simulate_mjx",
@@ -162,12 +164,14 @@ def phase_steps(task: TaskSpec) -> tuple[int, int, int, int]:
 
 
 def control_schedule(task: TaskSpec) -> np.ndarray:
-    """The open-loop control table, (T, nu) float32, columns [lift target m, left, right motor].
+    """The open-loop control table, (T, nu) float32, columns [lift target m, left, right jaw
+    speed m/s].
 
-    Approach: the hand descends from APPROACH_HEIGHT_M to its grasp height, jaws idle. Close: both
-    motors at full force (a saturating command clamped to `force` newtons by the per-design force
-    range; the speed is bounded by the joint damping). Lift: a smooth
-    (cosine) ramp of the lift target to `lift_mm`. Hold: everything held.
+    Approach: the hand descends from APPROACH_HEIGHT_M to its grasp height, jaws still. Close,
+    lift and hold: each jaw servo's target (its actuator's activation, started at the jaw's
+    start opening, `jaw_start_m`) runs closed at `close_speed_mm_s` up to its range past the
+    closed stop, so a blocked jaw's servo saturates at the design's force clamp. Lift: a smooth
+    (cosine) ramp of the lift target to `lift_mm`. Hold: the hand held.
     """
     na, nc, nl, nh = phase_steps(task)
     lift = task.sim.lift_mm * 1e-3
@@ -175,8 +179,28 @@ def control_schedule(task: TaskSpec) -> np.ndarray:
     approach = np.linspace(h0, 0.0, na)
     ramp = 0.5 - 0.5 * np.cos(np.linspace(0.0, math.pi, nl))
     z = np.concatenate([approach, np.zeros(nc), lift * ramp, np.full(nh, lift)])
-    motor = np.concatenate([np.zeros(na), np.full(nc + nl + nh, scene_lib.MOTOR_SATURATE)])
-    return np.stack([z, motor, motor], axis=-1).astype(np.float32)
+    speed = task.sim.close_speed_mm_s * 1e-3
+    jaw = np.concatenate([np.zeros(na), np.full(nc + nl + nh, speed)])
+    return np.stack([z, jaw, jaw], axis=-1).astype(np.float32)
+
+
+def part_reach(scene: scene_lib.Scene, perturbations: jax.Array) -> jax.Array:
+    """How far the displaced part reaches along the closing axis on either side of the hand
+    axis: max |x| of its hull vertices, (P,) metres."""
+    p = jnp.asarray(perturbations, jnp.float32)
+    v = jnp.asarray(np.concatenate([np.asarray(h.vertices) for h in scene.part.hulls]), jnp.float32)
+    c, s = jnp.cos(p[:, 2:3]), jnp.sin(p[:, 2:3])
+    x = v[None, :, 0] * c - v[None, :, 1] * s + p[:, 0:1]
+    return jnp.abs(x).max(-1)
+
+
+def jaw_start_m(opening_m: jax.Array, half_stroke_m: jax.Array, reach_m: jax.Array) -> jax.Array:
+    """Where each jaw starts (its slide joint's position, 0 = fully open): as far closed as
+    leaves `scene.JAW_START_CLEARANCE_M` between its face and the part (the kinematics of the
+    perturbed pose), so a rollout does not simulate the jaws' free travel. A part that the open
+    jaws do not clear starts them fully open."""
+    start = opening_m / 2 - reach_m - scene_lib.JAW_START_CLEARANCE_M
+    return jnp.clip(start, 0.0, half_stroke_m)
 
 
 def initial_qpos(scene: scene_lib.Scene, perturbations: jax.Array) -> jax.Array:
@@ -193,6 +217,7 @@ def initial_qpos(scene: scene_lib.Scene, perturbations: jax.Array) -> jax.Array:
 
 
 _initial_qpos_host = host_jit(initial_qpos, static_argnums=0)  # the C engine's path
+_part_reach_host = host_jit(part_reach, static_argnums=0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -311,11 +336,17 @@ def simulate_c(
     qpos_off = mujoco.mj_stateSize(m0, mujoco.mjtState.mjSTATE_TIME)
     qvel_off = qpos_off + m0.nq
     qpos0 = _initial_qpos_host(scene, perts.reshape(-1, 3)).astype(np.float64)
+    reach = np.asarray(_part_reach_host(scene, perts.reshape(-1, 3)), np.float64)
+    opening = np.repeat(np.asarray(params.jawdist + params.stroke, np.float64), num_perts)
+    half_stroke = np.repeat(np.asarray(params.stroke, np.float64) / 2, num_perts)
+    start = np.clip(opening / 2 - reach - scene_lib.JAW_START_CLEARANCE_M, 0.0, half_stroke)
     d = datas[0]
     init = np.empty((qpos0.shape[0], nstate))
     for i, q in enumerate(qpos0):
         mujoco.mj_resetData(m0, d)
         d.qpos[:] = q
+        d.qpos[list(scene.finger_qpos_adr)] = start[i]
+        d.act[:] = start[i]
         mujoco.mj_getState(m0, d, init[i], spec)
     ctrl = control_schedule(task).astype(np.float64)[None]
     ends = _phase_ends(task)
@@ -454,8 +485,18 @@ def simulate_mjx(
     ends = jnp.asarray(_phase_ends(task), jnp.int32)
     perts = jnp.asarray(perturbations, jnp.float32)
 
-    def one(m, qpos0):
-        d = (mjx.make_data(m) if data is None else data).replace(qpos=qpos0)
+    left, right = scene.finger_qpos_adr
+    right_body, joint = scene.finger_body_ids[1], scene.finger_joint_ids[0]
+
+    def one(m, pert):
+        qpos0 = initial_qpos(scene, pert[None])[0]
+        # the design's opening and stroke, from its (batched) model fields
+        start = jaw_start_m(
+            2 * m.body_pos[right_body, 0], m.jnt_range[joint, 1], part_reach(scene, pert[None])[0]
+        )
+        qpos0 = qpos0.at[left].set(start).at[right].set(start)
+        d = mjx.make_data(m) if data is None else data
+        d = d.replace(qpos=qpos0, act=jnp.full_like(d.act, start))
         snaps0 = jnp.zeros((3,) + qpos0.shape, qpos0.dtype)
 
         # One scan over the whole schedule (one compiled step); the phase-end states are kept in
@@ -480,8 +521,7 @@ def simulate_mjx(
         return Snapshots(snaps[0], snaps[1], snaps[2], qvel, d.time)
 
     def per_design(m, p):
-        q0 = initial_qpos(scene, p)
-        return jax.vmap(one, in_axes=(None, 0))(m, q0)
+        return jax.vmap(one, in_axes=(None, 0))(m, p)
 
     if _is_warp(mx) if flat_worlds is None else flat_worlds:
         # MuJoCo Warp flattens nested vmaps into one world axis and reads a batched model field
@@ -490,7 +530,7 @@ def simulate_mjx(
         # fields repeated per world maps each world to its own design.
         fm, flat_perts, shape = flatten_worlds(mx, in_axes, perts)
         with jax.named_scope("rollout"):
-            snaps = jax.vmap(one, in_axes=(in_axes, 0))(fm, initial_qpos(scene, flat_perts))
+            snaps = jax.vmap(one, in_axes=(in_axes, 0))(fm, flat_perts)
         if _is_warp(mx):
             limit_warp_graph_cache()
         return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), snaps)

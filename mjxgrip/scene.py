@@ -4,16 +4,19 @@ World frame: the table top is the plane z = 0; the gripper closes along world x;
 pose puts the part frame at the origin with its long axis along x.
 
 The gripper: a `hand` body on a vertical slide joint (`lift`, position servo with gravity
-compensation) carries two finger bodies on slide joints along their closing axes. Each finger is
-driven by a force motor (`force` newtons) against joint damping, so it closes at a bounded speed
-(`SimSpec.close_speed_mm_s`) and squeezes with exactly `force` once blocked, like an electric
-parallel gripper; a joint equality couples the two jaws (rack and pinion), so the jaws stay
-symmetric about the hand axis and a grasped part is centred between them.
+compensation) carries two finger bodies on slide joints along their closing axes. Each jaw is a
+servo like an electric parallel gripper's: a position loop of fixed gains (`JAW_KP`, `JAW_KV`)
+follows a target (its actuator's activation, integrating the speed command) that runs closed at
+`SimSpec.close_speed_mm_s`, with its force clamped to the design's `force` newtons. So every
+design closes at the same speed and, once blocked, squeezes with exactly `force`; the gains, and
+so the closing dynamics, do not depend on the force. A rollout starts the jaws just clear of the
+displaced part (`grasp.jaw_start_m`). A joint equality couples the two jaws (rack and pinion), so
+the jaws stay symmetric about the hand axis and a grasped part is centred between them.
 
 Finger geometry is the fixed set of `geometry.NUM_FINGER_BOXES` boxes per finger (see
 `mjxgrip.geometry.finger_boxes`). Everything that depends on the finger design lives in traced
-`mjx.Model` fields (geom size/pos/quat/rbound/aabb, finger body positions, joint ranges and damping,
-actuator gains and force ranges), so one compiled rollout serves a whole batch of designs.
+`mjx.Model` fields (geom size/pos/quat/rbound/aabb, finger body positions, joint ranges and
+actuator force ranges), so one compiled rollout serves a whole batch of designs.
 
 Mesh fingers (`build_scene(task, finger_meshes=...)`, e.g. imprint fingers from
 `build_imprint_scene`): each finger body carries one convex mesh geom per piece instead of the
@@ -22,7 +25,10 @@ holds exactly one finger shape: batch its rollouts over perturbations (and over 
 stroke and force, the only design fields it still takes), never over shapes.
 
 Collision filtering (contype/conaffinity): table (1, 0), finger boxes (2, 0), part (0, 3): only
-finger<->part and part<->table collide; finger<->table and finger<->finger never do.
+finger<->part and part<->table collide; finger<->table and finger<->finger never do. Friction per
+pair: the finger and table geoms have a higher `priority` than the part, so MuJoCo takes each
+contact's friction from the finger (`SimSpec.friction_finger`) or the table
+(`SimSpec.friction_table`) alone instead of the larger of the two geoms' values.
 """
 
 from __future__ import annotations
@@ -39,7 +45,7 @@ import mujoco
 import numpy as np
 
 from mjxgrip import geometry
-from mjxgrip.config import ConfigError, FingerSpec, TaskSpec
+from mjxgrip.config import JAW_SERVO_KP_N_M, JAW_SERVO_KV_N_S_M, ConfigError, FingerSpec, TaskSpec
 from mjxgrip.parallel import host_jit
 
 __all__ = [
@@ -56,15 +62,25 @@ __all__ = [
 
 FINGER_SIDES = ("left", "right")
 APPROACH_HEIGHT_M = 0.010  # the hand starts this far above its grasp height
-# Motor command while closing: far above any force limit, so each motor saturates at exactly its
-# per-design `actuator_forcerange` (= the finger's `force`), also when that is 0.
-MOTOR_SATURATE = 1e4
-# Contact softness (the time constant is SimSpec.contact_timeconst_s, damping ratio 1): a time
-# constant of 2 time steps (the stiffest MuJoCo integrates stably) keeps
-# finger<->part penetration near 0.2 mm at 20 N on the ~20 g default part (checked in tests).
-# A higher impedance (dmax 0.99+) or impratio > 2 made the Newton solver diverge on this light
-# part (measured: 5 of 36 perturbed grasps blew up), so both stay moderate; see SimSpec.
-SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
+# Jaw servo (each jaw): a position loop of fixed stiffness and damping, both inside the force
+# clamp (a real servo's motor force is what is limited), the same for every design: the design
+# sets only the clamp. Critically damped with the finger's mass (kv = 2 sqrt(kp m)); explicit in
+# the Euler integrator, stable for kv dt / m < 2 (1.26 at the default 1 ms step; config.py
+# allows steps up to 1.5 ms). A blocked jaw's force rises at JAW_KP x close speed (1000 N/s at
+# the default 50 mm/s) to its clamp; the target may run JAW_TARGET_LEAD_M past the closed stop.
+JAW_KP = JAW_SERVO_KP_N_M
+JAW_KV = JAW_SERVO_KV_N_S_M
+JAW_TARGET_LEAD_M = 0.05
+# A rollout starts each jaw this far from the displaced part (grasp.jaw_start_m)
+JAW_START_CLEARANCE_M = 0.001
+
+
+def contact_solimp(sim) -> tuple[float, float, float, float, float]:
+    """The contacts' solimp: impedance from 0.95 at first touch to `sim.contact_dmax` at
+    `sim.contact_width_mm` penetration (MuJoCo's sigmoid, midpoint 0.5, power 2)."""
+    return (0.95, sim.contact_dmax, sim.contact_width_mm * 1e-3, 0.5, 2.0)
+
+
 LIFT_KP = 4000.0  # N/m
 LIFT_KV = 150.0  # N s/m
 
@@ -183,14 +199,14 @@ def build_mjcf(
                 )
                 geoms.append(
                     f'<geom name="{side}_piece{k}" type="mesh" mesh="{side}_piece{k}" '
-                    f'contype="2" conaffinity="0" friction="{sim.friction_finger} 0.005 0.0001" '
-                    f'rgba="0.3 0.5 0.8 1"/>'
+                    f'contype="2" conaffinity="0" priority="1" '
+                    f'friction="{sim.friction_finger} 0.005 0.0001" rgba="0.3 0.5 0.8 1"/>'
                 )
         for j, name in enumerate(() if finger_meshes is not None else geometry.FINGER_BOX_NAMES):
             geoms.append(
                 f'<geom name="{side}_{name}" type="box" size="{_fmt(boxes.half_size[j])}" '
                 f'pos="{_fmt(boxes.pos[j])}" quat="{_fmt(boxes.quat[j])}" contype="2" '
-                f'conaffinity="0" friction="{sim.friction_finger} 0.005 0.0001" '
+                f'conaffinity="0" priority="1" friction="{sim.friction_finger} 0.005 0.0001" '
                 f'rgba="0.3 0.5 0.8 1"/>'
             )
         return f"""
@@ -199,16 +215,25 @@ def build_mjcf(
         <inertial pos="{length / 2:.9g} 0 -0.005" mass="{sim.finger_mass_kg}"
                   diaginertia="2e-5 2e-5 2e-5"/>
         <joint name="{side}_slide" type="slide" axis="0 0 1" limited="true"
-               range="0 {float(params.stroke) / 2:.9g}" damping="{damping:.9g}"/>
+               range="0 {float(params.stroke) / 2:.9g}"/>
         {"".join(geoms)}
       </body>"""
 
     rest_z = 0.0  # part meshes rest with their lowest point on z = 0
     grasp_z = sim.tip_clearance_mm * 1e-3
     fmax = max(float(params.force), 1e-6)
-    damping = float(params.force) / (sim.close_speed_mm_s * 1e-3)
     gravcomp = (sim.hand_mass_kg + 2 * sim.finger_mass_kg) * 9.81
     bodies = [finger_body(side) for side in FINGER_SIDES]  # before the assets are joined
+    travel = geometry.PARAM_BOUNDS["stroke"][1] / 2 + JAW_TARGET_LEAD_M
+
+    def servo(side: str) -> str:  # ctrl: the target's speed; act: the target (m)
+        return (
+            f'<general name="{side}_servo" joint="{side}_slide" dyntype="integrator" '
+            f'gaintype="fixed" gainprm="{JAW_KP}" biastype="affine" '
+            f'biasprm="0 {-JAW_KP} {-JAW_KV}" actlimited="true" actrange="0 {travel:.9g}" '
+            f'ctrllimited="false" forcelimited="true" forcerange="-{fmax:.9g} {fmax:.9g}"/>'
+        )
+
     return f"""
 <mujoco model="mjxgrip">
   <compiler angle="radian" autolimits="true"/>
@@ -218,13 +243,14 @@ def build_mjcf(
     <flag eulerdamp="enable"/>
   </option>
   <default>
-    <geom solref="{sim.contact_timeconst_s:.9g} 1" solimp="{_fmt(SOLIMP)}" condim="3"/>
+    <geom solref="{sim.contact_timeconst_s:.9g} 1" solimp="{_fmt(contact_solimp(sim))}"
+          condim="3"/>
   </default>
   <asset>
     {"".join(assets)}
   </asset>
   <worldbody>
-    <geom name="table" type="plane" size="0.5 0.5 0.01" contype="1" conaffinity="0"
+    <geom name="table" type="plane" size="0.5 0.5 0.01" contype="1" conaffinity="0" priority="1"
           friction="{sim.friction_table} 0.005 0.0001" rgba="0.8 0.8 0.8 1"/>
     <body name="part" pos="0 0 {rest_z:.9g}">
       <freejoint name="part_free"/>
@@ -244,10 +270,8 @@ def build_mjcf(
   <actuator>
     <general name="lift" joint="lift" gaintype="fixed" gainprm="{LIFT_KP}" biastype="affine"
              biasprm="{gravcomp:.9g} {-LIFT_KP} {-LIFT_KV}"/>
-    <motor name="left_motor" joint="left_slide" gear="1" ctrllimited="false"
-           forcelimited="true" forcerange="-{fmax:.9g} {fmax:.9g}"/>
-    <motor name="right_motor" joint="right_slide" gear="1" ctrllimited="false"
-           forcelimited="true" forcerange="-{fmax:.9g} {fmax:.9g}"/>
+    {servo("left")}
+    {servo("right")}
   </actuator>
 </mujoco>
 """
@@ -314,7 +338,7 @@ def build_scene(
         finger_geom_ids=geom_ids,
         finger_body_ids=tuple(name(B, f"finger_{s}") for s in FINGER_SIDES),
         finger_joint_ids=joints,
-        finger_actuator_ids=tuple(name(A, f"{s}_motor") for s in FINGER_SIDES),
+        finger_actuator_ids=tuple(name(A, f"{s}_servo") for s in FINGER_SIDES),
         lift_actuator_id=name(A, "lift"),
         part_body_id=name(B, "part"),
         part_qpos_adr=int(model.jnt_qposadr[name(J, "part_free")]),
@@ -355,12 +379,10 @@ def design_fields(scene: Scene, params: geometry.FingerParams) -> dict[str, jax.
     )
     jnt_range = jnp.stack([zero, params.stroke / 2], -1)
     jnt_range = jnp.stack([jnt_range, jnt_range], -2)
-    damping = params.force / scene.close_speed_m_s
     force = jnp.stack([-params.force, params.force], -1)
     fields = {
         "body_pos": body_pos,
         "jnt_range": jnt_range,
-        "dof_damping": jnp.stack([damping, damping], -1),
         "actuator_forcerange": jnp.stack([force, force], -2),
     }
     if scene.mesh_fingers:
@@ -381,7 +403,6 @@ def design_fields(scene: Scene, params: geometry.FingerParams) -> dict[str, jax.
 
 
 def _field_index(scene: Scene, field: str) -> np.ndarray:
-    m = scene.model
     geom_fields = {}
     if not scene.mesh_fingers:  # mesh pieces keep the sizes and poses they were compiled with
         geoms = np.array(scene.finger_geom_ids[0] + scene.finger_geom_ids[1])
@@ -394,7 +415,6 @@ def _field_index(scene: Scene, field: str) -> np.ndarray:
         **geom_fields,
         "body_pos": np.array(scene.finger_body_ids),
         "jnt_range": np.array(scene.finger_joint_ids),
-        "dof_damping": np.array([m.jnt_dofadr[j] for j in scene.finger_joint_ids]),
         "actuator_forcerange": np.array(scene.finger_actuator_ids),
     }[field]
 

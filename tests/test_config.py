@@ -37,7 +37,7 @@ def test_file_and_dotted_overrides(tmp_path):
         ("[finger]\nforce_n = 'strong'\n", "finger.force_n"),
         (
             "[sim]\ntimestep_s = 0.5\n",
-            r"sim.timestep_s = 0.5 is out of range: allowed \[0.0001, 0.01\]",
+            r"sim.timestep_s = 0.5 is out of range: allowed \[0.0001, 0.0015\]",
         ),
         ("[finger]\ncut = 'round'\n", "finger.cut"),
         ("[perturb]\ny_mm = [3, -3, 5]\n", "perturb.y_mm"),

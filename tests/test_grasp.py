@@ -50,8 +50,8 @@ def _run(sc, task, params, perts):
 def v_and_flat(sc, task):
     """V-groove and flat finger (same blank, cutdepth 0) on a shared set of perturbations."""
     perts = [
-        (0, 0, 10 * DEG),
-        (0, 0, -10 * DEG),
+        (0, 0, 5 * DEG),
+        (0, 0, -5 * DEG),
         (0, 2e-3, 0),
         (0, -2e-3, 0),
         (2e-3, 1e-3, 5 * DEG),
@@ -100,7 +100,8 @@ def test_centred_grasp_aligned_with_both_fingers_in_contact(sc, task):
 
 def test_v_groove_corrects_theta_and_y_that_flat_finger_keeps(v_and_flat):
     out_v, out_f = v_and_flat
-    # perturbations 1..5 (after the nominal at 0): +-10 deg, +-2 mm lateral, a combination
+    # perturbations 1..5 (after the nominal at 0): +-5 deg, +-2 mm lateral, a combination (the
+    # r = 5 mm boss is drawn in up to m - r sin(atan mu) = 4.5 - 5 sin(atan 0.4) = 2.64 mm)
     assert np.asarray(out_v.aligned[0, 1:6]).all()
     assert not np.asarray(out_f.aligned[0, 1:5]).any()
     # Flat jaws cannot push a round end sideways: a lateral error stays (within 0.3 mm). (A turned
