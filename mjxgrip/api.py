@@ -751,6 +751,10 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
     box = host_jit(grasp.capability_box, static_argnums=1)(
         outc.aligned.reshape((1,) + shape), task.perturb
     )[0]
+    tie_widths, tied = host_jit(grasp.capability_box_ties, static_argnums=1)(
+        outc.aligned.reshape((1,) + shape), task.perturb
+    )
+    ties = np.asarray(tie_widths)[np.asarray(tied)[0]]
     status = np.asarray(outc.status)[0]
     counts = {s.name.lower(): int((status == s).sum()) for s in grasp.Status}
     blank = float(params.length * params.width * params.depth)
@@ -769,6 +773,16 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
             "dy_mm": float(box[1]) * 1e3,
             "dtheta_deg": math.degrees(float(box[2])),
         },
+        # every box of the maximal normalized volume, best first (the first is capability_box):
+        # ties go to the largest smallest normalized half-width, then dx, dy, dtheta
+        "capability_box_ties": [
+            {
+                "dx_mm": float(w[0]) * 1e3,
+                "dy_mm": float(w[1]) * 1e3,
+                "dtheta_deg": math.degrees(w[2]),
+            }
+            for w in ties
+        ],
         "status_counts": counts,
         "nominal_in_hand": {
             "x_mm": float(outc.in_hand[0, centre, 0]) * 1e3,

@@ -58,6 +58,7 @@ __all__ = [
     "sim_failure_kinds",
     "alignment_metrics",
     "capability_box",
+    "capability_box_ties",
     "phase_steps",
 ]
 
@@ -98,8 +99,9 @@ class AlignMetrics(NamedTuple):
 
     success_rate: jax.Array
     alignment_rate: jax.Array
-    variance_alignment: jax.Array  # A = mean(max(0, 1 - sigma/sigma_exp)) over pos and ang
-    sigma_pos_m: jax.Array
+    # A = aligned fraction * mean(max(0, 1 - sigma/sigma_exp)) over pos and ang of the aligned
+    variance_alignment: jax.Array
+    sigma_pos_m: jax.Array  # over the aligned grasps
     sigma_ang_rad: jax.Array
 
 
@@ -748,30 +750,52 @@ _classify_host = host_jit(classify, static_argnums=(0, 1, 4))
 
 
 def alignment_metrics(
-    outcomes: Outcomes, perturbations: jax.Array, mask: jax.Array | None = None
+    outcomes: Outcomes,
+    perturbations: jax.Array,
+    mask: jax.Array | None = None,
+    *,
+    ignore_yaw: bool = False,
 ) -> AlignMetrics:
     """Success and alignment rates and the variance-alignment index per design.
 
-    sigma_pos / sigma_ang: per-axis std of the final in-hand position (mean of x, y) / yaw over
-    successful grasps; sigma_exp: the std of the input perturbations on the same axes (for a
-    uniform input of half-width s this is 2s/sqrt(12), the BACKGROUND.md formula).
+    The variance-alignment index counts every grasp: A = f_aligned * A_aligned, where f_aligned
+    is the fraction of all counted grasps that ended aligned (`Outcomes.aligned`: a success
+    within the `align.tol_*` tolerances) and A_aligned = mean over position and angle of
+    max(0, 1 - sigma / sigma_exp) over the aligned grasps. sigma_pos / sigma_ang: the per-axis
+    std of the final in-hand error (mean of x, y) / of the yaw error (modulo the part's
+    symmetry, as `classify` reports it) over those grasps; sigma_exp: the std of the input
+    perturbations on the same axes over all counted grasps (for a uniform input of half-width
+    s this is 2s/sqrt(12), the BACKGROUND.md formula).
+
+    Why this form: the framework's index took sigma over the successful grasps only, so a grasp
+    that slipped, dropped or failed was left out and raised nothing but also cost nothing (A =
+    1.00 with half the grasps misaligned, all of them "slipped"). A variance taken over
+    misaligned poses cannot fix that, since a misaligned pose near the mean lowers sigma. Here a
+    grasp that does not end aligned, whatever its status, only lowers f_aligned and leaves
+    A_aligned as it was, so it can never raise A. 0 <= A <= 1, and A = 1 exactly when every
+    grasp ends aligned (so succeeded) with the same final in-hand pose. Fewer than two aligned
+    grasps give A = 0.
 
     Args:
       outcomes: Outcomes with leading shape (D, P).
       perturbations: (P, 3) or (D, P, 3).
       mask: optional (D, P) or (P,) bool of rollouts to count (e.g. excluding the nominal one).
+      ignore_yaw: the part is axially symmetric (`part.symmetry = "axial"`): its yaw is not a
+        pose to align, and A_aligned is the position term alone.
     """
     ok = outcomes.status == Status.SUCCESS
     valid = jnp.ones_like(ok) if mask is None else jnp.broadcast_to(mask, ok.shape)
     n = jnp.maximum(valid.sum(-1), 1)
     success = (ok & valid).sum(-1) / n
-    aligned = (outcomes.aligned & valid).sum(-1) / n
-    w = (ok & valid).astype(jnp.float32)
+    good = outcomes.aligned & ok & valid
+    aligned = good.sum(-1) / n
+    w = good.astype(jnp.float32)
     nw = jnp.maximum(w.sum(-1, keepdims=True), 1.0)
-    x = jnp.where(w[..., None] > 0, outcomes.in_hand, 0.0)
+    # the error vs the nominal grasp (yaw wrapped, modulo the symmetry): its std is the in-hand
+    # pose's, and an aligned error is finite
+    x = jnp.where(w[..., None] > 0, outcomes.error, 0.0)
     mean = (x * w[..., None]).sum(-2, keepdims=True) / nw[..., None]
-    dev = jnp.where(w[..., None] > 0, outcomes.in_hand - mean, 0.0)
-    dev = dev.at[..., 2].set(_wrap(dev[..., 2]))
+    dev = jnp.where(w[..., None] > 0, x - mean, 0.0)
     std = jnp.sqrt((dev**2 * w[..., None]).sum(-2) / nw)
     p = jnp.broadcast_to(jnp.asarray(perturbations, jnp.float32), outcomes.in_hand.shape)
     vmask = valid[..., None].astype(jnp.float32)
@@ -781,29 +805,51 @@ def alignment_metrics(
     sig_ang = std[..., 2]
     exp_pos = jnp.maximum(pstd[..., :2].mean(-1), 1e-9)
     exp_ang = jnp.maximum(pstd[..., 2], 1e-9)
-    idx = 0.5 * (jnp.maximum(0.0, 1 - sig_pos / exp_pos) + jnp.maximum(0.0, 1 - sig_ang / exp_ang))
-    idx = jnp.where(w.sum(-1) > 1, idx, 0.0)
+    term_pos = jnp.maximum(0.0, 1 - sig_pos / exp_pos)
+    term_ang = jnp.maximum(0.0, 1 - sig_ang / exp_ang)
+    within = term_pos if ignore_yaw else 0.5 * (term_pos + term_ang)
+    idx = jnp.where(w.sum(-1) > 1, aligned * within, 0.0)
     return AlignMetrics(success, aligned, idx, sig_pos, sig_ang)
 
 
-def capability_box(aligned_grid: jax.Array, spec: PerturbSpec) -> jax.Array:
-    """Largest centred box of the perturbation grid inside which every grasp ends aligned.
+def _box_priority(shape: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The static ranking of every centred box of a grid of `shape` (`capability_box`).
 
-    Every box symmetric about the grid centre, (2a+1) x (2b+1) x (2c+1) cells, is checked with a
-    summed-volume table (pure jnp, batched over leading axes). "Largest" maximizes the box volume
-    normalized by the grid's ranges, each cell counting its own half-step (so a box that is thin
-    along one axis still ranks by the other two). The reported half-widths are the largest
-    *tested* perturbations inside the box, a * step: every simulated grasp within +-(a, b, c)
-    steps ended aligned. A centre that is not aligned gives all zeros (as does the centre alone).
-
-    Args:
-      aligned_grid: (..., nx, ny, nt) bool.
-      spec: the PerturbSpec of the grid (symmetric, odd steps).
+    Box (a, b, c) spans (2a+1) x (2b+1) x (2c+1) cells; its normalized half-width along an axis
+    of n > 1 steps is (a + 1/2) / (n - 1) (each cell counts its own half-step; the grid spans
+    n - 1 steps). The keys, compared exactly in integers (a common denominator):
+      1. the normalized volume, the product of the normalized half-widths;
+      2. the smallest normalized half-width (the most evenly shaped box);
+      3. the normalized half-widths along dx, then dy, then dtheta (a fixed axis order).
+    An axis of one step has only a = 0 and counts neither in the volume nor in the minimum. The
+    keys of two different boxes never all agree, so the order is total.
 
     Returns:
-      (..., 3) half-widths [dx_m, dy_m, dtheta_rad].
+      (rank (cx+1, cy+1, ct+1) int32, 0 the lowest priority and K-1 the highest, K the number of
+      boxes; volume key (cx+1, cy+1, ct+1) int32, equal exactly for boxes of equal normalized
+      volume).
     """
-    xs, ys, ts = grid_axes(spec)
+    halves = [np.arange(n // 2 + 1) for n in shape]
+    idx = np.meshgrid(*halves, indexing="ij")
+    denom = math.lcm(*(2 * (n - 1) for n in shape if n > 1)) if max(shape) > 1 else 1
+    widths, volume = [], np.ones(idx[0].shape, np.int64)
+    for n, a in zip(shape, idx, strict=True):
+        if n > 1:
+            widths.append((2 * a + 1).astype(np.int64) * (denom // (2 * (n - 1))))
+            volume = volume * (2 * a + 1)
+        else:  # no extent: never the smallest, no tie-break of its own
+            widths.append(np.full(a.shape, 2 * denom, np.int64))
+    smallest = np.minimum(np.minimum(widths[0], widths[1]), widths[2])
+    keys = [k.ravel() for k in (volume, smallest, *widths)]
+    order = np.lexsort(keys[::-1])  # ascending, the first key primary
+    rank = np.empty(order.size, np.int64)
+    rank[order] = np.arange(order.size)
+    return rank.reshape(volume.shape).astype(np.int32), volume.astype(np.int32)
+
+
+def _box_feasible(aligned_grid: jax.Array) -> jax.Array:
+    """(..., cx+1, cy+1, ct+1) bool: every grasp of centred box (a, b, c) ended aligned (a
+    summed-volume table of the misaligned cells, pure jnp)."""
     g = jnp.asarray(aligned_grid)
     shape = g.shape[-3:]
     bad = (~g).astype(jnp.int32)
@@ -828,24 +874,73 @@ def capability_box(aligned_grid: jax.Array, spec: PerturbSpec) -> jax.Array:
         + at(x1, y0, t0)
         - at(x0, y0, t0)
     )
+    return count == 0
+
+
+def _box_half_widths(spec: PerturbSpec, shape: tuple[int, int, int]) -> np.ndarray:
+    """(cx+1, cy+1, ct+1, 3) float32: the reported half-widths a * step [m, m, rad] of each box."""
     step = lambda v: (v[1] - v[0]) if len(v) > 1 else 0.0  # noqa: E731
-    hx = (a + 0.5) * step(xs)
-    hy = (b + 0.5) * step(ys)
-    ht = (c + 0.5) * step(ts)
-    rng = lambda v: max(float(v[-1] - v[0]), 1e-12)  # noqa: E731
-    vol = jnp.broadcast_to(
-        (jnp.maximum(hx, 1e-12) / rng(xs))
-        * (jnp.maximum(hy, 1e-12) / rng(ys))
-        * (jnp.maximum(ht, 1e-12) / rng(ts)),
-        count.shape,
-    )
-    vol = jnp.where(count == 0, vol, -1.0)
-    flat = vol.reshape(vol.shape[:-3] + (-1,))
+    axes = grid_axes(spec)
+    idx = np.meshgrid(*(np.arange(n // 2 + 1) for n in shape), indexing="ij")
+    return np.stack([i * step(v) for i, v in zip(idx, axes, strict=True)], -1).astype(np.float32)
+
+
+def capability_box(aligned_grid: jax.Array, spec: PerturbSpec) -> jax.Array:
+    """Largest centred box of the perturbation grid inside which every grasp ends aligned.
+
+    Every box symmetric about the grid centre, (2a+1) x (2b+1) x (2c+1) cells, is checked with a
+    summed-volume table (pure jnp, batched over leading axes). "Largest" maximizes the box volume
+    normalized by the grid's ranges, each cell counting its own half-step (so a box that is thin
+    along one axis still ranks by the other two). Ties of equal normalized volume (exact: the
+    keys are compared in integers) go to the box with the largest smallest normalized
+    half-width, then to the largest normalized half-width along dx, then dy, then dtheta; so the
+    reported box is unique (`capability_box_ties` lists every box of the maximal volume). The
+    reported half-widths are the largest *tested* perturbations inside the box, a * step: every
+    simulated grasp within +-(a, b, c) steps ended aligned. A centre that is not aligned gives
+    all zeros (as does the centre alone).
+
+    Args:
+      aligned_grid: (..., nx, ny, nt) bool.
+      spec: the PerturbSpec of the grid (symmetric, odd steps).
+
+    Returns:
+      (..., 3) half-widths [dx_m, dy_m, dtheta_rad].
+    """
+    g = jnp.asarray(aligned_grid)
+    shape = tuple(g.shape[-3:])
+    rank, _ = _box_priority(shape)
+    feasible = _box_feasible(g)
+    score = jnp.where(feasible, jnp.asarray(rank), -1)
+    flat = score.reshape(score.shape[:-3] + (-1,))
     best = jnp.argmax(flat, -1)
-    ia, ib, ic = jnp.unravel_index(best, (cx + 1, cy + 1, ct + 1))
-    ok = jnp.take_along_axis(flat, best[..., None], -1)[..., 0] > 0
-    out = jnp.stack([ia * step(xs), ib * step(ys), ic * step(ts)], -1).astype(jnp.float32)
-    return jnp.where(ok[..., None], out, 0.0)
+    ok = jnp.max(flat, -1) >= 0
+    widths = jnp.asarray(_box_half_widths(spec, shape).reshape(-1, 3))
+    return jnp.where(ok[..., None], widths[best], 0.0)
+
+
+def capability_box_ties(aligned_grid: jax.Array, spec: PerturbSpec) -> tuple[jax.Array, jax.Array]:
+    """Every maximal capability box: all centred boxes of the largest normalized volume whose
+    grasps all ended aligned (pure jnp, batched over leading axes).
+
+    Args:
+      aligned_grid: (..., nx, ny, nt) bool.
+      spec: the PerturbSpec of the grid (symmetric, odd steps).
+
+    Returns:
+      (half_widths (K, 3) [dx_m, dy_m, dtheta_rad] of all K centred boxes, in `capability_box`'s
+      order of preference, best first; tied (..., K) bool, the boxes of the maximal volume). The
+      first tied box is `capability_box`'s; none is tied when the centre is not aligned.
+    """
+    g = jnp.asarray(aligned_grid)
+    shape = tuple(g.shape[-3:])
+    rank, volume = _box_priority(shape)
+    order = np.argsort(-rank.ravel(), kind="stable")
+    feasible = _box_feasible(g).reshape(g.shape[:-3] + (-1,))[..., order]
+    vol = jnp.asarray(volume.ravel()[order])
+    best = jnp.max(jnp.where(feasible, vol, 0), -1, keepdims=True)
+    tied = feasible & (vol == best)
+    widths = jnp.asarray(_box_half_widths(spec, shape).reshape(-1, 3)[order])
+    return widths, tied
 
 
 def check_grid_centred(spec: PerturbSpec) -> None:

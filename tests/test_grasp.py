@@ -202,15 +202,21 @@ def test_grid_perturbations_order_and_centre(task):
 
 
 def _brute_box(g: np.ndarray) -> tuple[int, int, int]:
+    """The documented box by enumeration, in exact fractions: the largest normalized volume, then
+    the largest smallest normalized half-width, then the largest along dx, dy, dtheta."""
+    from fractions import Fraction
+
     cx, cy, ct = (n // 2 for n in g.shape)
-    best, arg = -1.0, None
+    best, arg = None, None
     for a in range(cx + 1):
         for b in range(cy + 1):
             for c in range(ct + 1):
                 if g[cx - a : cx + a + 1, cy - b : cy + b + 1, ct - c : ct + c + 1].all():
-                    vol = (a + 0.5) * (b + 0.5) * (c + 0.5)
-                    if vol > best:
-                        best, arg = vol, (a, b, c)
+                    cells = zip((a, b, c), g.shape, strict=True)
+                    w = [Fraction(2 * k + 1, 2 * (n - 1)) for k, n in cells]
+                    key = (w[0] * w[1] * w[2], min(w), *w)
+                    if best is None or key > best:
+                        best, arg = key, (a, b, c)
     return arg
 
 
@@ -233,6 +239,75 @@ def test_capability_box_empty_when_centre_fails():
     g = np.ones((3, 3, 3), bool)
     g[1, 1, 1] = False
     assert np.all(np.asarray(grasp.capability_box(jnp.asarray(g), spec)) == 0)
+
+
+def test_capability_box_tie_break_is_documented_and_ties_are_listed():
+    """Three boxes of equal normalized volume, (1, 1, 1), (4, 1, 0) and (0, 1, 4) steps, and no
+    larger one: the most evenly shaped wins (smallest half-width 3/16 of the range against
+    1/16), then dx before dtheta; all three are listed, best first. The old argmax took the first
+    in memory order, (0, 1, 4)."""
+    spec = config.PerturbSpec(x_mm=(-4, 4, 9), y_mm=(-4, 4, 9), theta_deg=(-8, 8, 9))
+    g = np.zeros((9, 9, 9), bool)
+    g[3:6, 3:6, 3:6] = True  # (1, 1, 1)
+    g[0:9, 3:6, 4] = True  # (4, 1, 0)
+    g[4, 3:6, 0:9] = True  # (0, 1, 4)
+    failed = g.copy()
+    failed[4, 4, 4] = False
+    batch = jnp.asarray(np.stack([g, failed]))
+    box = np.asarray(grasp.capability_box(batch, spec))
+    np.testing.assert_allclose(box[0], [1e-3, 1e-3, 2 * DEG], rtol=1e-6)
+    assert np.all(box[1] == 0)
+    assert _brute_box(g) == (1, 1, 1)
+    widths, tied = grasp.capability_box_ties(batch, spec)
+    widths, tied = np.asarray(widths), np.asarray(tied)
+    assert tied.shape == (2, 5 * 5 * 5) and not tied[1].any()
+    listed = widths[tied[0]] / [1e-3, 1e-3, 2 * DEG]
+    np.testing.assert_allclose(listed, [[1, 1, 1], [4, 1, 0], [0, 1, 4]], atol=1e-5)
+    np.testing.assert_allclose(widths[np.argmax(tied[0])], box[0])
+    # under jit too (it runs inside the jitted evaluate_batch)
+    np.testing.assert_array_equal(
+        np.asarray(jax.jit(grasp.capability_box, static_argnums=1)(batch, spec)), box
+    )
+
+
+def _outcomes(status, error, aligned):
+    status, error = np.asarray(status, np.int32), np.asarray(error, np.float32)
+    zeros = np.zeros(status.shape, np.float32)
+    return grasp.Outcomes(status, error, zeros, np.asarray(aligned, bool), error)
+
+
+def test_variance_alignment_counts_every_grasp():
+    """Half the grasps end aligned at one identical pose, the other half slipped to scattered
+    poses (the issue's case: A was 1.00 with 49 % misaligned, all "slipped"). A is at most the
+    aligned fraction; a misaligned success near the aligned pose does not raise it; A = 1 only
+    when every grasp ends aligned at the same pose."""
+    rng = np.random.default_rng(1)
+    num = 200
+    perts = (rng.uniform(-1, 1, (num, 3)) * [3e-3, 3e-3, 0.1]).astype(np.float32)
+    slipped = np.arange(num) % 2 == 1
+    error = np.where(slipped[:, None], perts, 0.0)
+    status = np.where(slipped, grasp.Status.SLIPPED, grasp.Status.SUCCESS)
+    m = grasp.alignment_metrics(_outcomes(status, error, ~slipped), perts)
+    assert float(m.success_rate[()]) == pytest.approx(0.5)
+    assert float(m.variance_alignment[()]) == pytest.approx(0.5, abs=1e-6)  # was 1.0
+    # the slipped half turned into misaligned successes 0.6 mm off: still unaligned
+    near = np.where(slipped[:, None], [6e-4, 0.0, 0.0], 0.0)
+    m2 = grasp.alignment_metrics(_outcomes(np.zeros(num), near, ~slipped), perts)
+    assert float(m2.variance_alignment[()]) <= float(m.variance_alignment[()]) + 1e-7
+    # every grasp aligned at one pose: 1; every grasp aligned but spread: below 1
+    all_ok = np.ones(num, bool)
+    m3 = grasp.alignment_metrics(_outcomes(np.zeros(num), np.zeros((num, 3)), all_ok), perts)
+    assert float(m3.variance_alignment[()]) == pytest.approx(1.0, abs=1e-6)
+    spread = perts * 0.1
+    m4 = grasp.alignment_metrics(_outcomes(np.zeros(num), spread, all_ok), perts)
+    assert 0.85 < float(m4.variance_alignment[()]) < 0.95
+    # an axial part's yaw spread does not count
+    yaw_only = np.zeros((num, 3), np.float32)
+    yaw_only[:, 2] = perts[:, 2]
+    m5 = grasp.alignment_metrics(_outcomes(np.zeros(num), yaw_only, all_ok), perts)
+    m6 = grasp.alignment_metrics(_outcomes(np.zeros(num), yaw_only, all_ok), perts, ignore_yaw=True)
+    assert float(m5.variance_alignment[()]) == pytest.approx(0.5, abs=1e-5)
+    assert float(m6.variance_alignment[()]) == pytest.approx(1.0, abs=1e-6)
 
 
 def test_variance_alignment_index_closed_form():
