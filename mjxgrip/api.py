@@ -30,6 +30,7 @@ import logging
 import math
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -41,7 +42,7 @@ import numpy as np
 
 from mjxgrip import geometry, grasp, optimize
 from mjxgrip import scene as scene_lib
-from mjxgrip.config import ConfigError, OptimizeSpec, TaskSpec, task_to_dict
+from mjxgrip.config import ConfigError, OptimizeSpec, PartSpec, TaskSpec, task_to_dict
 from mjxgrip.parallel import host_jit
 
 log = logging.getLogger("mjxgrip")
@@ -57,6 +58,7 @@ __all__ = [
     "engine_label",
     "initial_design",
     "check_design",
+    "check_task",
     "evaluate_batch",
     "align_report",
 ]
@@ -324,12 +326,14 @@ def _in_thread(fn: Callable[..., Any], *args: Any, name: str) -> Future:
 @functools.lru_cache(maxsize=8)
 def _task_context(task: TaskSpec) -> TaskContext:
     grasp.check_grid_centred(task.perturb)
+    part = task_part(task.part)
+    check_task(task, part)
     engine, impl = resolve_engine(task), resolve_impl(task)
     # The vision state does not depend on the scene: it is computed in a thread while the scene
     # compiles and its model goes to the device (MuJoCo Warp's set-up, seconds on a GPU). A
     # daemon thread, so that an error here is raised at once, not after the vision state.
     vision_future = _in_thread(_vision_state, _vision_key(task), name="mjxgrip-vision")
-    sc = scene_lib.build_scene(task)
+    sc = scene_lib.build_scene(task, part)
     mx = None
     if engine == "mjx":
         mx = grasp.put_model(sc.model, impl)
@@ -395,6 +399,62 @@ def check_design(design: Design, task: TaskSpec) -> None:
             f"[{lo:.6g}, {hi:.6g}] rad ({math.degrees(lo):g}..{math.degrees(hi):g} deg)"
         )
     geometry.check_finger_params(jax.tree_util.tree_map(np.asarray, design.finger), task.finger.cut)
+    check_task(task)
+    opening_mm = 1e3 * (
+        np.asarray(design.finger.jawdist, np.float64) + np.asarray(design.finger.stroke, np.float64)
+    )
+    for i, mm in enumerate(opening_mm):
+        _jaws_clear(task, task_part(task.part), float(mm), f"design.finger.stroke[{i}]")
+
+
+@functools.lru_cache(maxsize=4)
+def task_part(spec: PartSpec) -> geometry.Part:
+    """`geometry.load_part(spec)`, loaded once per part spec (the checks and the scene share it)."""
+    return geometry.load_part(spec)
+
+
+def _jaws_clear(task: TaskSpec, part: geometry.Part, opening_mm: float, where: str) -> None:
+    """The open jaws (`opening_mm` = jawdist + stroke) must be wider than the part along the
+    closing axis (x in the part frame), or no grasp can start."""
+    extent_mm = float(part.mesh.extents[0]) * 1e3
+    if opening_mm > extent_mm:
+        return
+    hint = ""
+    if task.part.kind == "mesh":
+        raw = extent_mm / 1e3 / geometry.PART_UNIT_SCALES[task.part.units]
+        lo = geometry.PART_SIZE_RANGE_M[0]
+        fits = [
+            (u, raw * k * 1e3)
+            for u, k in geometry.PART_UNIT_SCALES.items()
+            if u != task.part.units and lo <= raw * k and raw * k * 1e3 < opening_mm
+        ]
+        if fits:
+            hint = (
+                f" (read with part.units = {fits[0][0]!r} the part would be "
+                f"{fits[0][1]:.4g} mm long: check part.units)"
+            )
+    raise ConfigError(
+        f"{where}: the open jaws (finger.jawdist_mm + finger.stroke_mm = {opening_mm:.4g} mm) do "
+        f"not clear the part, {extent_mm:.4g} mm long along the closing axis; allowed "
+        f"jawdist_mm + stroke_mm > {extent_mm:.4g} mm{hint}"
+    )
+
+
+def check_task(task: TaskSpec, part: geometry.Part | None = None) -> None:
+    """Refuse a task that no grasp can succeed in, before any simulation.
+
+    The spec checks its own values (e.g. `finger.force_n` > 0, `FingerSpec`); loading the part
+    checks its size for `part.units` (1 mm .. 1 m) and that it is one solid
+    (`geometry.load_part`); here the parametrized finger's open jaws must clear the part along
+    the closing axis (the imprint finger checks the same in `scene.build_imprint_scene`).
+
+    Raises:
+      ConfigError: naming the key and the limit.
+    """
+    part = task_part(task.part) if part is None else part
+    if task.finger.kind == "param":
+        f = task.finger
+        _jaws_clear(task, part, f.jawdist_mm + f.stroke_mm, f"finger.stroke_mm = {f.stroke_mm!r}")
 
 
 @functools.lru_cache(maxsize=8)
@@ -544,7 +604,9 @@ def evaluate_batch(key: jax.Array, design: Design, *, task: TaskSpec) -> Metrics
         out = grasp.classify(ctx.scene, task, snaps, finger.stroke, nominal=ctx.centre)
         g = ctx.grid.shape[0]
         grid_out = jax.tree_util.tree_map(lambda x: x[:, :g], out)
-        am = grasp.alignment_metrics(grid_out, jnp.asarray(ctx.grid))
+        am = grasp.alignment_metrics(
+            grid_out, jnp.asarray(ctx.grid), ignore_yaw=task.part.symmetry == "axial"
+        )
         box = grasp.capability_box(
             grid_out.aligned.reshape((num_designs,) + ctx.grid_shape), task.perturb
         )
@@ -684,6 +746,34 @@ def _plot_outcome_map(path: Path, aligned, status, grid_shape, spec, box, title:
     plt.close(fig)
 
 
+in_hand_pose = host_jit(grasp._in_hand, static_argnums=(0, 1))  # [x, y, yaw, z - hand z]
+
+
+def symmetry_report(task: TaskSpec, part: geometry.Part) -> dict[str, Any]:
+    """The part's rotational symmetry as configured (`part.symmetry`) and as detected from its
+    mesh (`geometry.detect_symmetry`); warns (UserWarning) when they differ, since the yaw check
+    then either means nothing (a symmetric part checked as "none") or passes turned parts."""
+    found, order = geometry.detect_symmetry(part.mesh)
+    key, key_order = task.part.symmetry, task.part.symmetry_order
+    out: dict[str, Any] = {
+        "symmetry": key,
+        "symmetry_order": key_order,
+        "detected": found,
+        "detected_order": order,
+    }
+    if (found, order) != (key, key_order):
+        said = f"'n-fold' with part.symmetry_order = {order}" if found == "n-fold" else repr(found)
+        out["note"] = (
+            f"the part's mesh looks {said} about the vertical, but part.symmetry = {key!r}"
+            + (f" (order {key_order})" if key == "n-fold" else "")
+            + f": the yaw check works modulo the key; set part.symmetry = {found!r}"
+            + (f" and part.symmetry_order = {order}" if found == "n-fold" else "")
+            + " if the part's function has that symmetry too"
+        )
+        warnings.warn(out["note"], UserWarning, stacklevel=3)
+    return out
+
+
 def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) -> dict[str, Any]:
     """`mjxgrip align`: the alignment capability of the task's finger over the perturbation grid.
 
@@ -707,10 +797,13 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
     # an imprint finger has no cut-out parameters; its blank, jaw and force bounds still apply
     geometry.check_finger_params(params, "flat" if imprint else task.finger.cut)
     engine = resolve_engine(task)
+    part = task_part(task.part)
+    check_task(task, part)  # before any simulation
+    symmetry = symmetry_report(task, part)
     if imprint:
-        sc, fingers = scene_lib.build_imprint_scene(task)
+        sc, fingers = scene_lib.build_imprint_scene(task, part)
     else:
-        sc = scene_lib.build_scene(task)
+        sc = scene_lib.build_scene(task, part)
     perts, shape = grasp.grid_perturbations(task.perturb)
     centre = grasp.grid_centre(shape)
     batch = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], params)
@@ -747,7 +840,10 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
     bar.close()
     sim_s = time.perf_counter() - t0
     outc = grasp.classify_host(sc, task, snaps, batch.stroke, nominal=centre)
-    am = host_jit(grasp.alignment_metrics)(outc, perts)
+    axial = task.part.symmetry == "axial"
+    am = host_jit(grasp.alignment_metrics, static_argnames="ignore_yaw")(
+        outc, perts, ignore_yaw=axial
+    )
     box = host_jit(grasp.capability_box, static_argnums=1)(
         outc.aligned.reshape((1,) + shape), task.perturb
     )[0]
@@ -784,6 +880,7 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
             for w in ties
         ],
         "status_counts": counts,
+        "symmetry": symmetry,
         "nominal_in_hand": {
             "x_mm": float(outc.in_hand[0, centre, 0]) * 1e3,
             "y_mm": float(outc.in_hand[0, centre, 1]) * 1e3,
@@ -802,12 +899,23 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
         metrics["finger"], metrics["imprint"] = scene_lib.imprint_metrics(task, fingers)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     err = np.asarray(outc.error)[0]
-    rows = ["dx_mm,dy_mm,dtheta_deg,status,aligned,err_x_mm,err_y_mm,err_theta_deg"]
-    for p, s, a, e in zip(perts, status, np.asarray(outc.aligned)[0], err, strict=True):
+    tilt = np.asarray(outc.tilt_rad)[0]
+    # the part's height in the hand at the end of the hold (part origin - the hand's grasp
+    # height, grasp._in_hand's 4th component) and its change against the nominal grasp
+    z_hold = np.asarray(in_hand_pose(sc, task, np.asarray(snaps.qpos_hold, np.float32)))[0, :, 3]
+    err_z = np.where(np.isfinite(err[:, 0]), z_hold - z_hold[centre], np.nan)
+    rows = [
+        "dx_mm,dy_mm,dtheta_deg,status,aligned,err_x_mm,err_y_mm,err_theta_deg,err_tilt_deg,"
+        "err_z_mm,z_in_hand_mm"
+    ]
+    for i, (p, s, a, e) in enumerate(
+        zip(perts, status, np.asarray(outc.aligned)[0], err, strict=True)
+    ):
         rows.append(
             f"{p[0] * 1e3:.4f},{p[1] * 1e3:.4f},{math.degrees(p[2]):.4f},"
             f"{grasp.Status(int(s)).name.lower()},{int(a)},{e[0] * 1e3:.4f},"
-            f"{e[1] * 1e3:.4f},{math.degrees(e[2]):.4f}"
+            f"{e[1] * 1e3:.4f},{math.degrees(e[2]):.4f},{math.degrees(tilt[i]):.4f},"
+            f"{err_z[i] * 1e3:.4f},{z_hold[i] * 1e3:.4f}"
         )
     (out / "outcomes.csv").write_text("\n".join(rows) + "\n")
     _plot_outcome_map(

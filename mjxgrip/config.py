@@ -85,10 +85,27 @@ class PartSpec:
     density_kg_m3: float = 7850.0  # steel
     max_hulls: int = 8  # convex decomposition bound for a user mesh
     max_hull_vertices: int = 48  # per hull; MJX convex collision cost grows with it
+    # Rotational symmetry about the vertical through the centre of mass in the resting pose:
+    # "none", "axial" (every turn maps the part onto itself: the in-hand yaw is not checked) or
+    # "n-fold" (`symmetry_order` N >= 2 turns of 360/N deg: the yaw is checked modulo 360/N deg).
+    # align.tol_theta_deg checks the tilt in every case. `mjxgrip align` detects the mesh's
+    # symmetry (geometry.detect_symmetry) and warns when it differs from this key.
+    symmetry: str = "none"
+    symmetry_order: int = 1
+    # a mesh of several disjoint solids is refused unless this takes them as one rigid body
+    allow_multiple_bodies: bool = False
 
     def __post_init__(self):
         _check_choice("part", "kind", self.kind, ("default", "mesh"))
         _check_choice("part", "units", self.units, ("m", "mm", "in"))
+        _check_choice("part", "symmetry", self.symmetry, ("none", "axial", "n-fold"))
+        if self.symmetry == "n-fold":
+            _check_range("part", "symmetry_order", self.symmetry_order, 2, 360)
+        elif self.symmetry_order != 1:
+            raise ConfigError(
+                f"part.symmetry_order = {self.symmetry_order!r} is only used with part.symmetry "
+                f"= 'n-fold' (got part.symmetry = {self.symmetry!r}); leave it at 1"
+            )
         _check_range("part", "density_kg_m3", self.density_kg_m3, 100.0, 25000.0)
         _check_range("part", "max_hulls", self.max_hulls, 1, 64)
         _check_range("part", "max_hull_vertices", self.max_hull_vertices, 8, 256)
@@ -144,6 +161,12 @@ class FingerSpec:
     def __post_init__(self):
         _check_choice("finger", "cut", self.cut, ("flat", "v", "flat_v", "trapezoid"))
         _check_choice("finger", "kind", self.kind, ("param", "imprint"))
+        force = self.force_n
+        if not (isinstance(force, int | float) and math.isfinite(force) and 0 < force <= 200):
+            raise ConfigError(
+                f"finger.force_n = {force!r} is out of range: allowed (0, 200] N (the jaws are "
+                "force motors: without a grip force they never close on the part)"
+            )
         if not (isinstance(self.press_depth_mm, int | float) and self.press_depth_mm > 0):
             raise ConfigError(
                 f"finger.press_depth_mm = {self.press_depth_mm!r} is out of range: allowed (0, 50]"

@@ -45,7 +45,7 @@ import numpy as np
 import trimesh
 
 from mjxgrip import config as _config
-from mjxgrip.config import FingerSpec, PartSpec
+from mjxgrip.config import ConfigError, FingerSpec, PartSpec
 
 __all__ = [
     "CUT_FAMILIES",
@@ -61,6 +61,7 @@ __all__ = [
     "Part",
     "check_finger_params",
     "default_part_mesh",
+    "detect_symmetry",
     "export_finger_stl",
     "finger_boxes",
     "finger_mesh",
@@ -69,6 +70,7 @@ __all__ = [
     "groove_trapezoid",
     "load_part",
     "primitive_union_mesh",
+    "rotation_mismatch",
     "stable_poses",
     "stress_index",
     "volume_index",
@@ -88,7 +90,10 @@ LEVER_SEGMENTS = 16
 
 
 def default_part_mesh() -> trimesh.Trimesh:
-    """The built-in default part (42 mm x 10 mm x 8 mm steel lever), one convex hull.
+    """The built-in default part (37 mm x 10 mm x 8 mm steel lever, 19.8 g), one convex hull.
+
+    Its extents: 37 mm along x (boss centres 28 mm apart plus the radii 5 and 4 mm), 10 mm
+    along y (the larger boss), 8 mm thick.
 
     Returns:
       A watertight convex trimesh in metres, bottom face at z = 0, long axis along x, with at most
@@ -777,7 +782,9 @@ def export_finger_stl(
 # ---------------------------------------------------------------------------------------------
 # Parts
 
-_UNIT_SCALES = {"m": 1.0, "mm": 1e-3, "in": 0.0254}
+# metres per unit of a mesh file (part.units)
+PART_UNIT_SCALES = {"m": 1.0, "mm": 1e-3, "in": 0.0254}
+_UNIT_SCALES = PART_UNIT_SCALES
 PART_SIZE_RANGE_M = (1e-3, 1.0)
 # Largest allowed |volume(union of hulls) - volume(mesh)| / volume(mesh) of a decomposition.
 MAX_HULL_VOLUME_DEVIATION = 0.1
@@ -954,9 +961,21 @@ def _load_mesh_file(spec: PartSpec) -> trimesh.Trimesh:
     extent = float(np.max(mesh.extents))
     lo, hi = PART_SIZE_RANGE_M
     if not lo <= extent <= hi:
-        raise ValueError(
-            f"part.path = {spec.path!r}: the part is {extent:.6g} m across with part.units = "
-            f"{spec.units!r}, outside the allowed {lo:g} m .. {hi:g} m; check part.units"
+        raw = extent / _UNIT_SCALES[spec.units]
+        fits = [u for u, k in _UNIT_SCALES.items() if lo <= raw * k <= hi and u != spec.units]
+        hint = f" (the file is {raw:.6g} units across: part.units = {fits[0]!r} would fit)"
+        raise ConfigError(
+            f"part.units = {spec.units!r}: the part {spec.path!r} is {extent:.6g} m across, "
+            f"outside the allowed {lo:g} m .. {hi:g} m{hint if fits else ''}; check part.units"
+        )
+    bodies = [b for b in mesh.split(only_watertight=False) if b.volume > 0]
+    if len(bodies) > 1 and not spec.allow_multiple_bodies:
+        sizes = ", ".join(f"{b.volume * 1e9:.4g}" for b in bodies[:8])
+        raise ConfigError(
+            f"part.path = {spec.path!r}: the mesh holds {len(bodies)} disjoint solids (volumes "
+            f"{sizes}{', ...' if len(bodies) > 8 else ''} mm^3), which would be simulated as one "
+            "rigid part; export one solid, or set part.allow_multiple_bodies = true to take them "
+            "as one rigid body"
         )
     volume = float(mesh.volume)
     if volume <= 0:
@@ -971,6 +990,63 @@ def _load_mesh_file(spec: PartSpec) -> trimesh.Trimesh:
             f"{obb[-1]:.3g} m across"
         )
     return mesh
+
+
+# Rotational symmetry detection (`detect_symmetry`): a turn is a symmetry when the part and its
+# turned copy differ by at most this fraction of the part's volume. A 64-sided prism (a CAD
+# cylinder) turned by any angle differs by < 0.07 %, a hexagonal prism turned by 1 rad by 1.3 %,
+# the default lever turned by 180 deg by 7.6 %.
+SYMMETRY_VOLUME_TOL = 0.005
+# turns (rad) that no n-fold symmetry of order <= SYMMETRY_MAX_ORDER maps onto itself: a part
+# that survives all of them is axial
+_AXIAL_TEST_TURNS = (1.0, 2.399963229728653, 0.4084070449666731)  # 1 rad, golden angle, 23.4 deg
+SYMMETRY_MAX_ORDER = 24
+
+
+def _manifold(mesh: trimesh.Trimesh):
+    import manifold3d
+
+    return manifold3d.Manifold(
+        mesh=manifold3d.Mesh(
+            vert_properties=np.asarray(mesh.vertices, np.float32),
+            tri_verts=np.asarray(mesh.faces, np.uint32),
+        )
+    )
+
+
+def rotation_mismatch(mesh: trimesh.Trimesh, angle_rad: float) -> float:
+    """1 - V(part ∩ part turned by `angle_rad` about the z axis) / V(part): 0 when the turn maps
+    the part onto itself (manifold3d booleans; the mesh in its part frame, z through the CoM)."""
+    part = _manifold(mesh)
+    turned = part.rotate((0.0, 0.0, math.degrees(angle_rad)))
+    return float(1.0 - (part ^ turned).volume() / part.volume())
+
+
+def detect_symmetry(
+    mesh: trimesh.Trimesh,
+    *,
+    tol: float = SYMMETRY_VOLUME_TOL,
+    max_order: int = SYMMETRY_MAX_ORDER,
+) -> tuple[str, int]:
+    """The part's rotational symmetry about the vertical through its centre of mass, as
+    `part.symmetry` and `part.symmetry_order` would state it.
+
+    A turn is a symmetry when `rotation_mismatch` is at most `tol`. "axial" when three turns
+    unrelated to any small order (1 rad, the golden angle, 23.4 deg) all are; else "n-fold" with
+    the largest N <= `max_order` whose turn 2 pi / N is; else "none".
+
+    Args:
+      mesh: the part in its part frame (`load_part(...).mesh`: resting pose, CoM at x = y = 0).
+
+    Returns:
+      ("axial", 1), ("n-fold", N) or ("none", 1).
+    """
+    if all(rotation_mismatch(mesh, t) <= tol for t in _AXIAL_TEST_TURNS):
+        return "axial", 1
+    for order in range(max_order, 1, -1):
+        if rotation_mismatch(mesh, 2.0 * math.pi / order) <= tol:
+            return "n-fold", order
+    return "none", 1
 
 
 def _volume_deviation(hulls: tuple[trimesh.Trimesh, ...], mesh: trimesh.Trimesh) -> float:
@@ -1002,8 +1078,10 @@ def load_part(
 
     Raises:
       FileNotFoundError: part.path does not exist.
-      ValueError: unreadable or empty file, non-watertight, degenerate, or out-of-range size mesh;
-        or the decomposition needs more than part.max_hulls hulls (or part.max_hull_vertices
+      ConfigError: a size outside PART_SIZE_RANGE_M for part.units (named, with the units that
+        would fit), or several disjoint solids without part.allow_multiple_bodies.
+      ValueError: unreadable or empty file, non-watertight or degenerate mesh; or the
+        decomposition needs more than part.max_hulls hulls (or part.max_hull_vertices
         vertices) to stay within max_volume_deviation.
     """
     if spec.kind == "default":

@@ -34,7 +34,7 @@ import numpy as np
 
 from mjxgrip import geometry
 from mjxgrip import scene as scene_lib
-from mjxgrip.config import ConfigError, PerturbSpec, TaskSpec
+from mjxgrip.config import ConfigError, PartSpec, PerturbSpec, TaskSpec
 from mjxgrip.parallel import host_jit, map_prefix
 
 __all__ = [
@@ -59,6 +59,7 @@ __all__ = [
     "alignment_metrics",
     "capability_box",
     "capability_box_ties",
+    "yaw_period_rad",
     "phase_steps",
 ]
 
@@ -88,7 +89,9 @@ class Outcomes(NamedTuple):
     """Per-rollout results (leading shape (..., ))."""
 
     status: jax.Array  # int32 Status
-    error: jax.Array  # (..., 3) in-hand pose error [dx_m, dy_m, dtheta_rad] vs the nominal grasp
+    # (..., 3) in-hand pose error [dx_m, dy_m, dtheta_rad] vs the nominal grasp; dtheta modulo
+    # the part's symmetry (0 for an axial part)
+    error: jax.Array
     tilt_rad: jax.Array  # in-hand tilt change vs the nominal grasp
     aligned: jax.Array  # bool: success and within the AlignSpec tolerances
     in_hand: jax.Array  # (..., 3) final in-hand pose [x_m, y_m, yaw_rad]
@@ -630,6 +633,26 @@ def _wrap(a: jax.Array) -> jax.Array:
     return jnp.arctan2(jnp.sin(a), jnp.cos(a))
 
 
+def yaw_period_rad(spec: PartSpec) -> float:
+    """The turn about the vertical that maps the part onto itself (`part.symmetry`): 2 pi for
+    "none", 2 pi / N for "n-fold", 0 for "axial" (every turn: the yaw is not checked)."""
+    if spec.symmetry == "axial":
+        return 0.0
+    if spec.symmetry == "n-fold":
+        return 2.0 * math.pi / spec.symmetry_order
+    return 2.0 * math.pi
+
+
+def _yaw_error(e: jax.Array, period: float) -> jax.Array:
+    """A yaw difference reduced to the part's symmetry: wrapped to [-pi, pi] without one,
+    to [-period/2, period/2] for an n-fold part, and 0 for an axial part."""
+    if period == 0.0:
+        return jnp.zeros_like(e)
+    if period == 2.0 * math.pi:
+        return _wrap(e)
+    return e - period * jnp.round(e / period)
+
+
 def _in_hand(scene: scene_lib.Scene, task: TaskSpec, qpos: jax.Array) -> jax.Array:
     a = scene.part_qpos_adr
     pos, quat = qpos[..., a : a + 3], qpos[..., a + 3 : a + 7]
@@ -686,6 +709,9 @@ def classify(
       nominal: index along P of the unperturbed grasp whose in-hand pose is the *expected* one;
         None compares against the hand centre with zero yaw instead.
 
+    The yaw error is taken modulo the part's symmetry (`part.symmetry`, `yaw_period_rad`; an
+    axial part has none), and the tilt is checked against `align.tol_theta_deg` in every case.
+
     Returns:
       Outcomes with leading shape (D, P).
     """
@@ -724,7 +750,8 @@ def classify(
         ref_tilt = tilt[..., nominal : nominal + 1]
         ref_ok = status[..., nominal] == Status.SUCCESS
     err = in_hand - ref
-    err = err.at[..., 2].set(_wrap(err[..., 2]))
+    # the yaw modulo the part's symmetry (part.symmetry); the tilt below is checked regardless
+    err = err.at[..., 2].set(_yaw_error(err[..., 2], yaw_period_rad(task.part)))
     tilt_err = jnp.abs(tilt - ref_tilt)
     al = task.align
     tol = jnp.array([al.tol_x_mm * 1e-3, al.tol_y_mm * 1e-3, math.radians(al.tol_theta_deg)])

@@ -535,3 +535,64 @@ def test_task_context_builds_the_scene_beside_the_vision_state(task, monkeypatch
     finally:
         release.set()
         api._task_context.cache_clear()
+
+
+@pytest.mark.parametrize(
+    ("mesh_mm", "units", "match"),
+    [
+        # a 60 mm box, jaws that open to 50 mm
+        ((60.0, 20.0, 10.0), "mm", r"finger.stroke_mm = 50.0: the open jaws .* 50 mm\) do not "),
+        # a 12 mm part read in inches is 305 mm long: the error says which units would fit
+        ((12.0, 12.0, 8.0), "in", r"304.8 mm long .*part.units = 'mm' the part would be 12 mm"),
+    ],
+)
+def test_align_refuses_parts_the_open_jaws_cannot_clear(
+    tmp_path, monkeypatch, mesh_mm, units, match
+):
+    """Refused before any simulation: no rollout runs and no output is written."""
+    import trimesh
+
+    from mjxgrip import grasp
+
+    def no_rollouts(*args, **kwargs):
+        raise AssertionError("a rollout ran for an impossible task")
+
+    monkeypatch.setattr(grasp, "simulate_c", no_rollouts)
+    path = tmp_path / "part.stl"
+    trimesh.creation.box(mesh_mm).export(path)
+    task = config.load_task(
+        "smoke", ['part.kind="mesh"', f'part.path="{path}"', f'part.units="{units}"']
+    )
+    with pytest.raises(config.ConfigError, match=match):
+        api.align_report(task, tmp_path / "out", progress=False)
+    assert not (tmp_path / "out" / "metrics.json").exists()
+    with pytest.raises(config.ConfigError, match=match):
+        api.check_design(api.initial_design(task), task)
+
+
+def test_align_checks_each_designs_jaw_opening(task):
+    """A design whose jaws open to 36 mm cannot pick the 37 mm lever, whatever the task says."""
+    d = _designs(task, [4.5, 4.5], [5.0, 5.0])
+    narrow = d._replace(finger=d.finger._replace(stroke=jnp.asarray([0.05, 0.036], jnp.float32)))
+    with pytest.raises(config.ConfigError, match=r"design.finger.stroke\[1\]: .* 36 mm\) do not"):
+        api.check_design(narrow, task)
+    api.check_design(d, task)
+
+
+def test_align_notes_a_detected_symmetry_that_the_key_lacks(tmp_path):
+    import trimesh
+
+    from mjxgrip import geometry
+
+    path = tmp_path / "pin.stl"
+    trimesh.creation.cylinder(radius=6.0, height=8.0, sections=64).export(path)
+    task = config.load_task("smoke", ['part.kind="mesh"', f'part.path="{path}"'])
+    part = geometry.load_part(task.part)
+    with pytest.warns(UserWarning, match=r"looks 'axial' .* part.symmetry = 'none'"):
+        rep = api.symmetry_report(task, part)
+    assert rep["detected"] == "axial" and "part.symmetry = 'axial'" in rep["note"]
+    axial = config.load_task(
+        "smoke", ['part.kind="mesh"', f'part.path="{path}"', 'part.symmetry="axial"']
+    )
+    rep = api.symmetry_report(axial, part)  # no warning: warnings are errors in the tests
+    assert "note" not in rep

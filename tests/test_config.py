@@ -52,6 +52,18 @@ def test_file_and_dotted_overrides(tmp_path):
             r"vision.runtime_backend = 'gpu' is not allowed: choose one of \['opencv', 'jax'\]",
         ),
         ("[finger\n", "invalid TOML"),
+        ("[finger]\nforce_n = 0\n", r"finger.force_n = 0.0 is out of range: allowed \(0, 200\] N"),
+        ("[finger]\nforce_n = -5\n", r"finger.force_n = -5.0 is out of range"),
+        ("[part]\nsymmetry = 'round'\n", r"part.symmetry = 'round' is not allowed"),
+        (
+            "[part]\nsymmetry = 'n-fold'\n",
+            r"part.symmetry_order = 1 is out of range: allowed \[2, 360\]",
+        ),
+        (
+            "[part]\nsymmetry = 'axial'\nsymmetry_order = 4\n",
+            r"part.symmetry_order = 4 is only used with part.symmetry = 'n-fold'",
+        ),
+        ("[part]\nallow_multiple_bodies = 1\n", "part.allow_multiple_bodies = 1 must be true or"),
     ],
 )
 def test_bad_config_names_the_field(tmp_path, text, match):
@@ -59,6 +71,30 @@ def test_bad_config_names_the_field(tmp_path, text, match):
     f.write_text(text)
     with pytest.raises(config.ConfigError, match=match):
         config.load_task(f)
+
+
+def test_part_symmetry_keys():
+    t = config.load_task(None, ['part.symmetry="n-fold"', "part.symmetry_order=6"])
+    assert (t.part.symmetry, t.part.symmetry_order) == ("n-fold", 6)
+    assert config.TaskSpec().part.symmetry == "none"  # the default lever has no symmetry
+    assert config.TaskSpec().part.allow_multiple_bodies is False
+
+
+def test_zero_force_refused_on_the_command_line(tmp_path, capsys):
+    rc = cli.main(["align", "--set", "finger.force_n=0", "--out", str(tmp_path / "o")])
+    assert rc == 2
+    assert "finger.force_n = 0.0 is out of range: allowed (0, 200]" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # refused before anything ran
+
+
+def test_jaws_narrower_than_the_part_refused_before_any_simulation(tmp_path, capsys):
+    """The default lever is 37 mm long along the closing axis: jaws opening to 30 mm cannot
+    start a grasp; `mjxgrip align` says so before building the scene."""
+    rc = cli.main(["align", "--set", "finger.stroke_mm=30", "--out", str(tmp_path / "o")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "finger.stroke_mm = 30.0" in err and "jawdist_mm + stroke_mm > 37 mm" in err
+    assert not (tmp_path / "o" / "metrics.json").exists()
 
 
 def test_bad_overrides_and_missing_file(tmp_path):
@@ -106,4 +142,16 @@ def test_cli_align_smoke_writes_outputs(tmp_path):
     assert 0 < m["alignment_rate"] <= 1 and m["status_counts"]["success"] > 0
     for f in ("outcome_map.png", "outcomes.csv", "finger.stl"):
         assert (out / f).stat().st_size > 0
-    assert len((out / "outcomes.csv").read_text().splitlines()) == 28
+    rows = (out / "outcomes.csv").read_text().splitlines()
+    assert len(rows) == 28
+    # every final error: x, y, yaw, tilt and the in-hand height (vs the nominal grasp, and as is)
+    header = rows[0].split(",")
+    for col in ("err_x_mm", "err_y_mm", "err_theta_deg", "err_tilt_deg", "err_z_mm"):
+        assert col in header
+    nominal = dict(zip(header, rows[1 + 13].split(","), strict=True))  # the grid's centre
+    assert float(nominal["err_z_mm"]) == 0.0 and nominal["status"] == "success"
+    # the part hangs from the fingers: its bottom (origin) below the hand's grasp height
+    assert -8.0 < float(nominal["z_in_hand_mm"]) < 1.0
+    # the reported box is the first of the listed maximal boxes; the lever has no symmetry
+    assert m["capability_box_ties"][0] == m["capability_box"]
+    assert m["symmetry"]["detected"] == "none" and "note" not in m["symmetry"]

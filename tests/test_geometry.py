@@ -13,7 +13,7 @@ import pytest
 import trimesh
 
 from mjxgrip import geometry as G
-from mjxgrip.config import FingerSpec, PartSpec
+from mjxgrip.config import ConfigError, FingerSpec, PartSpec
 
 CUTS = G.CUT_FAMILIES
 CHEAP_COACD = {"resolution": 400, "mcts_iterations": 20, "mcts_nodes": 10, "mcts_max_depth": 2}
@@ -315,7 +315,7 @@ def test_stress_index_closed_form_and_trends():
     assert s[0] > s[1] > s[2]
     s = [float(G.stress_index(_params("v", width_mm=w), "v")) for w in (16.0, 12.0, 9.0)]
     assert s[0] > s[1] > s[2]
-    assert float(G.stress_index(_params("v", force_n=0.0), "v")) == 1.0
+    assert float(G.stress_index(_params("v")._replace(force=0.0), "v")) == 1.0  # a 0 N design
 
 
 def test_volume_index_falls_with_depth():
@@ -485,3 +485,64 @@ def test_bad_part_files_raise_clear_errors(tmp_path):
     sheet = trimesh.creation.box((40.0, 40.0, 0.01))
     with pytest.raises(ValueError, match="flat"):
         G.load_part(PartSpec(kind="mesh", path=str(_write(tmp_path / "sheet.stl", sheet))))
+
+
+def test_disjoint_solids_refused_unless_taken_as_one_body(tmp_path):
+    """Two 10 x 10 x 10 mm boxes 5 mm apart in one STL: refused by default (the error names
+    part.path and the key); with part.allow_multiple_bodies they load as one rigid part of
+    both volumes."""
+    a = trimesh.creation.box((10.0, 10.0, 10.0))
+    b = trimesh.creation.box((10.0, 10.0, 10.0))
+    b.apply_translation((15.0, 0.0, 0.0))
+    path = _write(tmp_path / "two.stl", trimesh.util.concatenate([a, b]))
+    spec = PartSpec(kind="mesh", path=str(path), max_hulls=4)
+    with pytest.raises(ConfigError, match=r"part.path = .*two.stl.* 2 disjoint solids") as e:
+        G.load_part(spec, coacd_options=CHEAP_COACD)
+    assert "part.allow_multiple_bodies = true" in str(e.value)
+    part = G.load_part(
+        dataclasses.replace(spec, allow_multiple_bodies=True), coacd_options=CHEAP_COACD
+    )
+    assert part.mesh.volume == pytest.approx(2e-6, rel=1e-9)
+    assert len(part.hulls) >= 2
+    # one solid with a closed cavity is one body (its inner shell has negative volume)
+    hollow = trimesh.creation.box((20.0, 20.0, 20.0))
+    cavity = trimesh.creation.box((8.0, 8.0, 8.0))
+    cavity.invert()
+    shell = _write(tmp_path / "hollow.stl", trimesh.util.concatenate([hollow, cavity]))
+    loaded = G.load_part(PartSpec(kind="mesh", path=str(shell)), coacd_options=CHEAP_COACD)
+    assert loaded.mesh.volume == pytest.approx((20**3 - 8**3) * 1e-9, rel=1e-6)
+
+
+def test_part_size_out_of_range_names_the_units_that_fit(tmp_path):
+    path = _write(tmp_path / "pin.stl", trimesh.creation.cylinder(radius=6.0, height=8.0))
+    with pytest.raises(
+        ConfigError,
+        match=r"part.units = 'm': .* 12 m across, outside the allowed 0.001 m .. 1 m .*"
+        r"part.units = 'mm' would fit",
+    ):
+        G.load_part(PartSpec(kind="mesh", path=str(path), units="m"))
+
+
+def _prism(sections: int) -> trimesh.Trimesh:
+    m = trimesh.creation.cylinder(radius=0.006, height=0.008, sections=sections)
+    m.apply_translation((0.0, 0.0, 0.004))
+    return m
+
+
+def test_detect_symmetry_of_round_polygonal_and_lever_parts(tmp_path):
+    path = _write(tmp_path / "pin.stl", trimesh.creation.cylinder(radius=6.0, height=8.0))
+    pin = G.load_part(PartSpec(kind="mesh", path=str(path)))  # 12 mm x 8 mm, on its end
+    assert G.detect_symmetry(pin.mesh) == ("axial", 1)
+    assert G.detect_symmetry(_prism(6)) == ("n-fold", 6)
+    assert G.detect_symmetry(_prism(5)) == ("n-fold", 5)
+    assert G.detect_symmetry(trimesh.creation.box((0.02, 0.01, 0.005))) == ("n-fold", 2)
+    assert G.detect_symmetry(trimesh.creation.box((0.01, 0.01, 0.005))) == ("n-fold", 4)
+    lever = G.load_part(PartSpec()).mesh
+    assert G.detect_symmetry(lever) == ("none", 1)
+    # the lever's two bosses differ (radii 5 and 4 mm): half a turn leaves 7.6 % unmatched
+    assert G.rotation_mismatch(lever, math.pi) == pytest.approx(0.0755, abs=0.002)
+    assert G.rotation_mismatch(_prism(6), math.pi / 3) < 1e-5
+
+
+def test_default_lever_is_37_by_10_by_8_mm():
+    np.testing.assert_allclose(G.default_part_mesh().extents, [0.037, 0.010, 0.008], atol=1e-9)

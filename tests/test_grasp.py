@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+import trimesh
 
 from mjxgrip import config, geometry, grasp, scene
 
@@ -120,7 +121,9 @@ def test_perturbation_beyond_capture_range_is_not_aligned(v_and_flat):
 
 
 def test_zero_force_does_not_hold_the_part(sc, task):
-    out, _ = _run(sc, task, _params(task, force_n=0.0), np.zeros((0, 3)))
+    # a task with finger.force_n = 0 is refused (test_config); a design may still reach 0 N
+    zero = _params(task)._replace(force=np.zeros(1, np.float32))
+    out, _ = _run(sc, task, zero, np.zeros((0, 3)))
     assert int(out.status[0, 0]) in (grasp.Status.MISSED, grasp.Status.DROPPED)
     assert not bool(out.aligned[0, 0])
 
@@ -372,3 +375,92 @@ def test_c_warnings_collects_from_the_rollout_threads():
             rollout.rollout([m] * 8, datas, init, np.zeros((1, 3, 0)))
         assert len(inner) == 8 and all(grasp._UNSTABLE.match(s) for s in inner)
     assert outer == inner  # both open blocks collected every warning
+
+
+@pytest.fixture(scope="module")
+def cylinder(tmp_path_factory):
+    """A 12 mm x 8 mm cylinder (64 sides) read from an STL, and C MuJoCo rollouts of the task's
+    V finger on it with yaw perturbations (which nothing turns back: a round part has no yaw)."""
+    path = tmp_path_factory.mktemp("cylinder") / "cylinder.stl"
+    trimesh.creation.cylinder(radius=6.0, height=8.0, sections=64).export(path)
+    task = config.TaskSpec(part=config.PartSpec(kind="mesh", path=str(path)))
+    part = geometry.load_part(task.part)
+    sc = scene.build_scene(task, part)
+    perts = np.array(
+        [(0, 0, 0), (0, 0, 10 * DEG), (0, 0, -10 * DEG), (0, 1e-3, 20 * DEG), (1e-3, 0, -15 * DEG)],
+        np.float32,
+    )
+    params = _params(task)
+    return task, part, sc, params, grasp.simulate_c(sc, task, params, perts)
+
+
+def _with_part(task, **changes):
+    return dataclasses.replace(task, part=dataclasses.replace(task.part, **changes))
+
+
+def _turn_part(sc, snaps, quat, rollouts=slice(None)):
+    """The snapshots with the part's orientation turned by `quat` (wxyz, world frame) from the
+    close on (all three qpos snapshots, so the hold sees no slip) in the given rollouts."""
+    a = sc.part_qpos_adr + 3
+    out = {}
+    for name in ("qpos_close", "qpos_lift", "qpos_hold"):
+        q = np.array(getattr(snaps, name), np.float64)
+        turned = q[..., a : a + 4].copy()
+        for idx in np.ndindex(q.shape[:-1]):
+            mujoco.mju_mulQuat(turned[idx], np.asarray(quat, np.float64), q[idx][a : a + 4])
+        q[..., rollouts, a : a + 4] = turned[..., rollouts, :]
+        out[name] = q
+    return snaps._replace(**out)
+
+
+def test_axial_part_ignores_yaw_but_checks_tilt(cylinder):
+    task, part, sc, params, snaps = cylinder
+    assert geometry.detect_symmetry(part.mesh) == ("axial", 1)
+    plain = grasp.classify(sc, task, snaps, params.stroke)
+    axial = grasp.classify(sc, _with_part(task, symmetry="axial"), snaps, params.stroke)
+    status = np.asarray(plain.status)
+    assert np.all(status == grasp.Status.SUCCESS)
+    # centred in x and y within tolerance, but turned by about the input yaw: misaligned as a
+    # part with a yaw, aligned as an axial one
+    err = np.asarray(plain.error)[0]
+    assert np.all(np.abs(err[:, :2]) < 0.5e-3)
+    assert np.all(np.abs(err[1:, 2]) > 5 * DEG)
+    np.testing.assert_array_equal(np.asarray(plain.aligned)[0], [True, False, False, False, False])
+    assert np.all(np.asarray(axial.aligned))
+    np.testing.assert_array_equal(np.asarray(axial.error)[0, :, 2], 0.0)
+    # tipped by 3 deg about x at the end of the hold: the tilt is still checked (1 deg); against
+    # the hand centre (nominal=None), as the nominal grasp is tipped too
+    s, c = math.sin(1.5 * DEG), math.cos(1.5 * DEG)
+    t_axial = _with_part(task, symmetry="axial")
+    upright = grasp.classify(sc, t_axial, snaps, params.stroke, nominal=None)
+    tipped = grasp.classify(sc, t_axial, _turn_part(sc, snaps, (c, s, 0, 0)), params.stroke, None)
+    assert np.all(np.asarray(upright.aligned))
+    assert np.all(np.asarray(tipped.status) == grasp.Status.SUCCESS)
+    assert not np.any(np.asarray(tipped.aligned))  # by the tilt alone
+    np.testing.assert_allclose(np.asarray(tipped.tilt_rad)[0], 3 * DEG, atol=0.5 * DEG)
+
+
+@pytest.mark.parametrize(
+    ("turn_deg", "symmetry", "order", "aligned"),
+    [
+        (60.0, "none", 1, False),
+        (60.0, "n-fold", 6, True),
+        (60.0, "n-fold", 4, False),
+        (-90.0, "n-fold", 4, True),
+        (30.0, "n-fold", 6, False),
+    ],
+)
+def test_n_fold_part_checks_yaw_modulo_its_turn(cylinder, turn_deg, symmetry, order, aligned):
+    """A copy of the centred grasp whose part is turned by `turn_deg` about the vertical after
+    the hold: aligned with the centred grasp exactly when the turn is a multiple of 360/N deg."""
+    task, _, sc, params, snaps = cylinder
+    twice = jax.tree_util.tree_map(lambda x: np.concatenate([x[:, :1], x[:, :1]], axis=1), snaps)
+    half = math.radians(turn_deg) / 2
+    turned = _turn_part(sc, twice, (math.cos(half), 0, 0, math.sin(half)), slice(1, 2))
+    t = _with_part(task, symmetry=symmetry, symmetry_order=order)
+    out = grasp.classify(sc, t, turned, params.stroke)
+    assert bool(np.asarray(out.aligned)[0, 1]) is aligned
+    period = 2 * math.pi / order
+    expect = math.radians(turn_deg) - period * round(math.radians(turn_deg) / period)
+    assert float(np.asarray(out.error)[0, 1, 2]) == pytest.approx(expect, abs=1e-4)
+    np.testing.assert_allclose(np.asarray(out.error)[0, 1, :2], 0.0, atol=1e-6)
