@@ -746,7 +746,7 @@ def _plot_outcome_map(path: Path, aligned, status, grid_shape, spec, box, title:
     plt.close(fig)
 
 
-in_hand_pose = host_jit(grasp._in_hand, static_argnums=(0, 1))  # [x, y, yaw, z - hand z]
+_in_hand_host = host_jit(grasp._in_hand, static_argnums=(0, 1))  # [x, y, yaw, z - hand z]
 
 
 def symmetry_report(task: TaskSpec, part: geometry.Part) -> dict[str, Any]:
@@ -902,7 +902,7 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
     tilt = np.asarray(outc.tilt_rad)[0]
     # the part's height in the hand at the end of the hold (part origin - the hand's grasp
     # height, grasp._in_hand's 4th component) and its change against the nominal grasp
-    z_hold = np.asarray(in_hand_pose(sc, task, np.asarray(snaps.qpos_hold, np.float32)))[0, :, 3]
+    z_hold = np.asarray(_in_hand_host(sc, task, np.asarray(snaps.qpos_hold, np.float32)))[0, :, 3]
     err_z = np.where(np.isfinite(err[:, 0]), z_hold - z_hold[centre], np.nan)
     rows = [
         "dx_mm,dy_mm,dtheta_deg,status,aligned,err_x_mm,err_y_mm,err_theta_deg,err_tilt_deg,"
