@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+import trimesh
 
 from mjxgrip import config, geometry, grasp, scene
 
@@ -121,7 +122,9 @@ def test_perturbation_beyond_capture_range_is_not_aligned(v_and_flat):
 
 
 def test_zero_force_does_not_hold_the_part(sc, task):
-    out, _ = _run(sc, task, _params(task, force_n=0.0), np.zeros((0, 3)))
+    # a task with finger.force_n = 0 is refused (test_config); a design may still reach 0 N
+    zero = _params(task)._replace(force=np.zeros(1, np.float32))
+    out, _ = _run(sc, task, zero, np.zeros((0, 3)))
     assert int(out.status[0, 0]) in (grasp.Status.MISSED, grasp.Status.DROPPED)
     assert not bool(out.aligned[0, 0])
 
@@ -203,15 +206,21 @@ def test_grid_perturbations_order_and_centre(task):
 
 
 def _brute_box(g: np.ndarray) -> tuple[int, int, int]:
+    """The documented box by enumeration, in exact fractions: the largest normalized volume, then
+    the largest smallest normalized half-width, then the largest along dx, dy, dtheta."""
+    from fractions import Fraction
+
     cx, cy, ct = (n // 2 for n in g.shape)
-    best, arg = -1.0, None
+    best, arg = None, None
     for a in range(cx + 1):
         for b in range(cy + 1):
             for c in range(ct + 1):
                 if g[cx - a : cx + a + 1, cy - b : cy + b + 1, ct - c : ct + c + 1].all():
-                    vol = (a + 0.5) * (b + 0.5) * (c + 0.5)
-                    if vol > best:
-                        best, arg = vol, (a, b, c)
+                    cells = zip((a, b, c), g.shape, strict=True)
+                    w = [Fraction(2 * k + 1, 2 * (n - 1)) for k, n in cells]
+                    key = (w[0] * w[1] * w[2], min(w), *w)
+                    if best is None or key > best:
+                        best, arg = key, (a, b, c)
     return arg
 
 
@@ -234,6 +243,75 @@ def test_capability_box_empty_when_centre_fails():
     g = np.ones((3, 3, 3), bool)
     g[1, 1, 1] = False
     assert np.all(np.asarray(grasp.capability_box(jnp.asarray(g), spec)) == 0)
+
+
+def test_capability_box_tie_break_is_documented_and_ties_are_listed():
+    """Three boxes of equal normalized volume, (1, 1, 1), (4, 1, 0) and (0, 1, 4) steps, and no
+    larger one: the most evenly shaped wins (smallest half-width 3/16 of the range against
+    1/16), then dx before dtheta; all three are listed, best first. The old argmax took the first
+    in memory order, (0, 1, 4)."""
+    spec = config.PerturbSpec(x_mm=(-4, 4, 9), y_mm=(-4, 4, 9), theta_deg=(-8, 8, 9))
+    g = np.zeros((9, 9, 9), bool)
+    g[3:6, 3:6, 3:6] = True  # (1, 1, 1)
+    g[0:9, 3:6, 4] = True  # (4, 1, 0)
+    g[4, 3:6, 0:9] = True  # (0, 1, 4)
+    failed = g.copy()
+    failed[4, 4, 4] = False
+    batch = jnp.asarray(np.stack([g, failed]))
+    box = np.asarray(grasp.capability_box(batch, spec))
+    np.testing.assert_allclose(box[0], [1e-3, 1e-3, 2 * DEG], rtol=1e-6)
+    assert np.all(box[1] == 0)
+    assert _brute_box(g) == (1, 1, 1)
+    widths, tied = grasp.capability_box_ties(batch, spec)
+    widths, tied = np.asarray(widths), np.asarray(tied)
+    assert tied.shape == (2, 5 * 5 * 5) and not tied[1].any()
+    listed = widths[tied[0]] / [1e-3, 1e-3, 2 * DEG]
+    np.testing.assert_allclose(listed, [[1, 1, 1], [4, 1, 0], [0, 1, 4]], atol=1e-5)
+    np.testing.assert_allclose(widths[np.argmax(tied[0])], box[0])
+    # under jit too (it runs inside the jitted evaluate_batch)
+    np.testing.assert_array_equal(
+        np.asarray(jax.jit(grasp.capability_box, static_argnums=1)(batch, spec)), box
+    )
+
+
+def _outcomes(status, error, aligned):
+    status, error = np.asarray(status, np.int32), np.asarray(error, np.float32)
+    zeros = np.zeros(status.shape, np.float32)
+    return grasp.Outcomes(status, error, zeros, np.asarray(aligned, bool), error)
+
+
+def test_variance_alignment_counts_every_grasp():
+    """Half the grasps end aligned at one identical pose, the other half slipped to scattered
+    poses (the issue's case: A was 1.00 with 49 % misaligned, all "slipped"). A is at most the
+    aligned fraction; a misaligned success near the aligned pose does not raise it; A = 1 only
+    when every grasp ends aligned at the same pose."""
+    rng = np.random.default_rng(1)
+    num = 200
+    perts = (rng.uniform(-1, 1, (num, 3)) * [3e-3, 3e-3, 0.1]).astype(np.float32)
+    slipped = np.arange(num) % 2 == 1
+    error = np.where(slipped[:, None], perts, 0.0)
+    status = np.where(slipped, grasp.Status.SLIPPED, grasp.Status.SUCCESS)
+    m = grasp.alignment_metrics(_outcomes(status, error, ~slipped), perts)
+    assert float(m.success_rate[()]) == pytest.approx(0.5)
+    assert float(m.variance_alignment[()]) == pytest.approx(0.5, abs=1e-6)  # was 1.0
+    # the slipped half turned into misaligned successes 0.6 mm off: still unaligned
+    near = np.where(slipped[:, None], [6e-4, 0.0, 0.0], 0.0)
+    m2 = grasp.alignment_metrics(_outcomes(np.zeros(num), near, ~slipped), perts)
+    assert float(m2.variance_alignment[()]) <= float(m.variance_alignment[()]) + 1e-7
+    # every grasp aligned at one pose: 1; every grasp aligned but spread: below 1
+    all_ok = np.ones(num, bool)
+    m3 = grasp.alignment_metrics(_outcomes(np.zeros(num), np.zeros((num, 3)), all_ok), perts)
+    assert float(m3.variance_alignment[()]) == pytest.approx(1.0, abs=1e-6)
+    spread = perts * 0.1
+    m4 = grasp.alignment_metrics(_outcomes(np.zeros(num), spread, all_ok), perts)
+    assert 0.85 < float(m4.variance_alignment[()]) < 0.95
+    # an axial part's yaw spread does not count
+    yaw_only = np.zeros((num, 3), np.float32)
+    yaw_only[:, 2] = perts[:, 2]
+    m5 = grasp.alignment_metrics(_outcomes(np.zeros(num), yaw_only, all_ok), perts)
+    m6 = grasp.alignment_metrics(_outcomes(np.zeros(num), yaw_only, all_ok), perts, ignore_yaw=True)
+    assert float(m5.variance_alignment[()]) == pytest.approx(0.5, abs=1e-5)
+    assert float(m6.variance_alignment[()]) == pytest.approx(1.0, abs=1e-6)
 
 
 def test_variance_alignment_index_closed_form():
@@ -298,3 +376,92 @@ def test_c_warnings_collects_from_the_rollout_threads():
             rollout.rollout([m] * 8, datas, init, np.zeros((1, 3, 0)))
         assert len(inner) == 8 and all(grasp._UNSTABLE.match(s) for s in inner)
     assert outer == inner  # both open blocks collected every warning
+
+
+@pytest.fixture(scope="module")
+def cylinder(tmp_path_factory):
+    """A 12 mm x 8 mm cylinder (64 sides) read from an STL, and C MuJoCo rollouts of the task's
+    V finger on it with yaw perturbations (which nothing turns back: a round part has no yaw)."""
+    path = tmp_path_factory.mktemp("cylinder") / "cylinder.stl"
+    trimesh.creation.cylinder(radius=6.0, height=8.0, sections=64).export(path)
+    task = config.TaskSpec(part=config.PartSpec(kind="mesh", path=str(path)))
+    part = geometry.load_part(task.part)
+    sc = scene.build_scene(task, part)
+    perts = np.array(
+        [(0, 0, 0), (0, 0, 10 * DEG), (0, 0, -10 * DEG), (0, 1e-3, 20 * DEG), (1e-3, 0, -15 * DEG)],
+        np.float32,
+    )
+    params = _params(task)
+    return task, part, sc, params, grasp.simulate_c(sc, task, params, perts)
+
+
+def _with_part(task, **changes):
+    return dataclasses.replace(task, part=dataclasses.replace(task.part, **changes))
+
+
+def _turn_part(sc, snaps, quat, rollouts=slice(None)):
+    """The snapshots with the part's orientation turned by `quat` (wxyz, world frame) from the
+    close on (all three qpos snapshots, so the hold sees no slip) in the given rollouts."""
+    a = sc.part_qpos_adr + 3
+    out = {}
+    for name in ("qpos_close", "qpos_lift", "qpos_hold"):
+        q = np.array(getattr(snaps, name), np.float64)
+        turned = q[..., a : a + 4].copy()
+        for idx in np.ndindex(q.shape[:-1]):
+            mujoco.mju_mulQuat(turned[idx], np.asarray(quat, np.float64), q[idx][a : a + 4])
+        q[..., rollouts, a : a + 4] = turned[..., rollouts, :]
+        out[name] = q
+    return snaps._replace(**out)
+
+
+def test_axial_part_ignores_yaw_but_checks_tilt(cylinder):
+    task, part, sc, params, snaps = cylinder
+    assert geometry.detect_symmetry(part.mesh) == ("axial", 1)
+    plain = grasp.classify(sc, task, snaps, params.stroke)
+    axial = grasp.classify(sc, _with_part(task, symmetry="axial"), snaps, params.stroke)
+    status = np.asarray(plain.status)
+    assert np.all(status == grasp.Status.SUCCESS)
+    # centred in x and y within tolerance, but turned by about the input yaw: misaligned as a
+    # part with a yaw, aligned as an axial one
+    err = np.asarray(plain.error)[0]
+    assert np.all(np.abs(err[:, :2]) < 0.5e-3)
+    assert np.all(np.abs(err[1:, 2]) > 5 * DEG)
+    np.testing.assert_array_equal(np.asarray(plain.aligned)[0], [True, False, False, False, False])
+    assert np.all(np.asarray(axial.aligned))
+    np.testing.assert_array_equal(np.asarray(axial.error)[0, :, 2], 0.0)
+    # tipped by 3 deg about x at the end of the hold: the tilt is still checked (1 deg); against
+    # the hand centre (nominal=None), as the nominal grasp is tipped too
+    s, c = math.sin(1.5 * DEG), math.cos(1.5 * DEG)
+    t_axial = _with_part(task, symmetry="axial")
+    upright = grasp.classify(sc, t_axial, snaps, params.stroke, nominal=None)
+    tipped = grasp.classify(sc, t_axial, _turn_part(sc, snaps, (c, s, 0, 0)), params.stroke, None)
+    assert np.all(np.asarray(upright.aligned))
+    assert np.all(np.asarray(tipped.status) == grasp.Status.SUCCESS)
+    assert not np.any(np.asarray(tipped.aligned))  # by the tilt alone
+    np.testing.assert_allclose(np.asarray(tipped.tilt_rad)[0], 3 * DEG, atol=0.5 * DEG)
+
+
+@pytest.mark.parametrize(
+    ("turn_deg", "symmetry", "order", "aligned"),
+    [
+        (60.0, "none", 1, False),
+        (60.0, "n-fold", 6, True),
+        (60.0, "n-fold", 4, False),
+        (-90.0, "n-fold", 4, True),
+        (30.0, "n-fold", 6, False),
+    ],
+)
+def test_n_fold_part_checks_yaw_modulo_its_turn(cylinder, turn_deg, symmetry, order, aligned):
+    """A copy of the centred grasp whose part is turned by `turn_deg` about the vertical after
+    the hold: aligned with the centred grasp exactly when the turn is a multiple of 360/N deg."""
+    task, _, sc, params, snaps = cylinder
+    twice = jax.tree_util.tree_map(lambda x: np.concatenate([x[:, :1], x[:, :1]], axis=1), snaps)
+    half = math.radians(turn_deg) / 2
+    turned = _turn_part(sc, twice, (math.cos(half), 0, 0, math.sin(half)), slice(1, 2))
+    t = _with_part(task, symmetry=symmetry, symmetry_order=order)
+    out = grasp.classify(sc, t, turned, params.stroke)
+    assert bool(np.asarray(out.aligned)[0, 1]) is aligned
+    period = 2 * math.pi / order
+    expect = math.radians(turn_deg) - period * round(math.radians(turn_deg) / period)
+    assert float(np.asarray(out.error)[0, 1, 2]) == pytest.approx(expect, abs=1e-4)
+    np.testing.assert_allclose(np.asarray(out.error)[0, 1, :2], 0.0, atol=1e-6)
