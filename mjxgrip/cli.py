@@ -4,10 +4,13 @@
   mjxgrip align     [CONFIG] [--set k=v ...] [--out DIR]              finger alignment capability
   mjxgrip vision    [CONFIG] [--set k=v ...] [--out DIR]              vision error vs quantization
   mjxgrip locate    IMAGE [CONFIG] [--set k=v ...] [--out DIR]        pose of the part in a photo
+                    + verdict found (exit 0) / not_found (exit 3) / ambiguous (exit 4)
   mjxgrip calibrate IMAGES... --board COLSxROWS --square-mm S [--out FILE]
 
 CONFIG is a TOML file of overrides (or a built-in preset name: default, smoke, quick, cluster);
 `--set section.key=value` overrides on top. Unknown keys are rejected.
+Exit codes: 0 success (locate: part found), 2 bad input or config, 3 locate: part not found,
+4 locate: ambiguous (the pose and its near-symmetric alternative score alike).
 """
 
 from __future__ import annotations
@@ -67,12 +70,25 @@ def cmd_vision(args) -> int:
     return 0
 
 
+EXIT_NOT_FOUND = 3
+EXIT_AMBIGUOUS = 4
+_LOCATE_EXIT = {"found": 0, "not_found": EXIT_NOT_FOUND, "ambiguous": EXIT_AMBIGUOUS}
+_LOCATE_EPILOG = f"""verdicts and exit codes:
+  found      (exit 0)  the score beats the calibrated part-free threshold and the pose beats its
+                       near-symmetric alternative (theta + vision.symmetry_deg) by the margin
+  not_found  (exit {EXIT_NOT_FOUND})  no part: the score is within what part-free images of this
+                       camera and table reach (vision.verdict_false_alarm)
+  ambiguous  (exit {EXIT_AMBIGUOUS})  a part, but the pose and its symmetric alternative score alike
+  bad input  (exit 2)  no such file, a directory, unreadable, not an image, wrong size
+The JSON (stdout and OUT/<stem>_locate.json) holds the verdict, pose, scores and thresholds."""
+
+
 def cmd_locate(args) -> int:
     from mjxgrip.vision import locate_report
 
     res = locate_report(args.image, _task(args), Path(args.out))
     print(json.dumps(res, indent=2, default=str))
-    return 0
+    return _LOCATE_EXIT[res["verdict"]]
 
 
 def cmd_calibrate(args) -> int:
@@ -126,8 +142,13 @@ def build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("vision", help="vision error and runtime against the rotation quantization")
     _add_common(v, "mjxgrip_vision")
     v.set_defaults(fn=cmd_vision)
-    loc = sub.add_parser("locate", help="estimate the part's pose in a photo")
-    loc.add_argument("image")
+    loc = sub.add_parser(
+        "locate",
+        help="estimate the part's pose in a photo, with a found / not_found / ambiguous verdict",
+        epilog=_LOCATE_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    loc.add_argument("image", help="one photo (PNG, JPEG, ...) of the calibrated camera's size")
     _add_common(loc, "mjxgrip_locate")
     loc.set_defaults(fn=cmd_locate)
     c = sub.add_parser("calibrate", help="camera calibration from checkerboard images")
@@ -143,7 +164,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)
-    except (ConfigError, FileNotFoundError, ValueError) as e:
+    except (ConfigError, FileNotFoundError, IsADirectoryError, PermissionError, ValueError) as e:
         print(f"mjxgrip {args.command}: error: {e}", file=sys.stderr)
         return 2
 

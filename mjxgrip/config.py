@@ -352,6 +352,19 @@ class VisionSpec:
     refine_steps: int = 0  # optax (Adam) continuous refinement steps after the parabola; 0 = off
     refine_lr_px: float = 0.1  # Adam step, in pixels of motion at the part's rim
     batch_size: int = 16  # images per matcher chunk (bounds memory)
+    # `locate` verification and verdict (mjxgrip.vision.verdict): the matcher's pose and its
+    # near-symmetric alternatives (theta + each of `symmetry_deg`) are re-scored at full
+    # resolution (high-passed) with templates every min(verify_step_deg, theta_step_deg) within
+    # +-theta_step_deg / 2 of each; the better one is reported. The verdict compares its score
+    # with the best scores on `verdict_num_images` part-free images of the camera and background
+    # model (threshold at the false-alarm probability `verdict_false_alarm` of a Gumbel fit), and
+    # its margin over the alternative with `verdict_margin_fraction` x the 1 % quantile of the
+    # margins on rendered parts.
+    verify_step_deg: float = 1.0  # 0 = report the matcher's pose unverified
+    symmetry_deg: tuple[float, ...] = (180.0,)  # () = no symmetric alternative
+    verdict_num_images: int = 64
+    verdict_false_alarm: float = 1e-3
+    verdict_margin_fraction: float = 0.25
     # error model
     num_scenes: int = 1000
     error_steps_deg: tuple[float, ...] = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 15.0, 20.0)
@@ -416,6 +429,13 @@ class VisionSpec:
         r("vision", "refine_steps", self.refine_steps, 0, 10_000)
         r("vision", "refine_lr_px", self.refine_lr_px, 1e-6, 10.0)
         r("vision", "batch_size", self.batch_size, 1, 4096)
+        if self.verify_step_deg != 0.0:
+            r("vision", "verify_step_deg", self.verify_step_deg, 0.05, 90.0)
+        for i, a in enumerate(self.symmetry_deg):
+            r("vision", f"symmetry_deg[{i}]", a, 1.0, 359.0)
+        r("vision", "verdict_num_images", self.verdict_num_images, 8, 100_000)
+        r("vision", "verdict_false_alarm", self.verdict_false_alarm, 1e-9, 0.5)
+        r("vision", "verdict_margin_fraction", self.verdict_margin_fraction, 0.0, 1.0)
         r("vision", "num_scenes", self.num_scenes, 1, 10_000_000)
         if not self.error_steps_deg:
             raise ConfigError("vision.error_steps_deg is empty: give at least one step in degrees")

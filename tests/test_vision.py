@@ -10,6 +10,7 @@ import dataclasses
 import functools
 import json
 import math
+import re
 import time
 
 import cv2
@@ -17,9 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from mjxgrip.kernels.ncc import ncc_direct, ncc_fft
 
 from mjxgrip.config import ConfigError, TaskSpec, VisionSpec, load_task
+from mjxgrip.kernels.ncc import ncc_direct, ncc_fft
 from mjxgrip.vision import (
     bank_for_step,
     build_template_bank,
@@ -54,6 +55,17 @@ from mjxgrip.vision import (
 from mjxgrip.vision.camera import _matrices_from_spec
 from mjxgrip.vision.match import crop_search
 from mjxgrip.vision.report import measure_runtime
+from mjxgrip.vision.verdict import (
+    AMBIGUOUS,
+    FOUND,
+    NOT_FOUND,
+    VERDICTS,
+    decide_verdict,
+    part_free_images,
+    thresholds_from_scores,
+    verify_bank,
+    verify_poses,
+)
 
 NUM_SCENES = 200
 STEPS_DEG = (2.0, 5.0, 10.0)
@@ -75,6 +87,7 @@ def small_vision(**kw) -> VisionSpec:
         error_steps_deg=STEPS_DEG,
         batch_size=50,
         table_step_deg=1.0,  # divides every tested step; the default is 0.5
+        verdict_num_images=32,
     )
     base.update(kw)
     return VisionSpec(**base)
@@ -565,6 +578,7 @@ def test_locate_report_finds_the_part_in_a_photo(tmp_path, banks):
     path = tmp_path / "photo.png"
     cv2.imwrite(str(path), np.round(np.asarray(img[0]) * 255).astype(np.uint8))
     res = locate_report(str(path), TASK, tmp_path / "out")
+    assert res["verdict"] == "found" and res["margin"] is None  # no alternative in +-30 deg
     assert abs(res["pose"]["x_mm"] - 1.5) < 0.5 and abs(res["pose"]["y_mm"] - 2.5) < 0.5
     assert abs(res["pose"]["theta_deg"] + 12.0) < 1.5
     saved = json.loads((tmp_path / "out" / "photo_locate.json").read_text())
@@ -594,3 +608,163 @@ def test_vision_report_writes_fig3_and_tables(tmp_path):
     with np.load(tmp_path / "vision_samples.npz") as samples:
         assert samples["errors"].shape == (2, 60, 3)
     assert rep["fast_vs_exhaustive"]["same_pose_fraction"] >= 0.98
+
+
+# ---------------------------------------------------------------------------------------------
+# `locate` verdict and symmetry verification, on images of an independent renderer (OpenCV
+# polygon fill of the projected outline on value-noise textures, noise, JPEG)
+
+LOC_SETS = [
+    "vision.image_width_px=160",
+    "vision.image_height_px=120",
+    "vision.fx_px=500.0",
+    "vision.fy_px=500.0",
+    "vision.cx_px=79.5",
+    "vision.cy_px=59.5",
+    "vision.pose_x_mm=6.0",
+    "vision.pose_y_mm=6.0",
+    "vision.theta_step_deg=10.0",  # the default step, all orientations: flips are possible
+    "vision.verdict_num_images=32",
+    "vision.batch_size=32",
+]
+LOC = load_task(None, LOC_SETS)
+NUM_LOC = 24
+
+
+@pytest.fixture(scope="module")
+def loc_bank():
+    return build_template_bank(LOC)
+
+
+@pytest.fixture(scope="module")
+def loc_parts(loc_bank):
+    from independent_images import part_images
+
+    images, poses = part_images(11, LOC, NUM_LOC)
+    det = locate_poses(LOC, images, bank=loc_bank)  # calibrates the verdict once
+    err = np.asarray(pose_errors(det.pose, jnp.asarray(poses, jnp.float32)))
+    return images, poses, det, err
+
+
+def test_loc_task_is_periodic_at_the_default_step():
+    assert LOC.vision.theta_step_deg == 10.0 and LOC.vision.theta_range_deg == 360.0
+    assert LOC.vision.symmetry_deg == (180.0,)
+
+
+def test_independent_part_images_are_found_without_flips(loc_parts):
+    _, _, det, err = loc_parts
+    pos_mm = np.linalg.norm(err[:, :2], axis=1) * 1e3
+    ang = np.degrees(np.abs(err[:, 2]))
+    assert np.all(ang < 90.0), f"180 deg flips: {np.sum(ang >= 90.0)} of {len(ang)}"
+    correct = (pos_mm < 2.0) & (ang < 10.0)
+    assert correct.all()
+    assert np.median(pos_mm) < 0.3 and np.median(ang) < 1.0  # the verified fine angle
+    verdicts = np.asarray(det.verdict)
+    assert np.all(verdicts[correct] == FOUND), verdicts
+
+
+def test_independent_part_free_images_are_not_found(loc_bank, loc_parts):
+    from independent_images import empty_images
+
+    images, kinds = empty_images(12, LOC, NUM_LOC)
+    assert set(kinds) == {"texture", "grey", "noise"}
+    det = locate_poses(LOC, images, bank=loc_bank)
+    assert np.all(np.asarray(det.verdict) == NOT_FOUND), np.asarray(det.verdict)
+    # the rejected scores sit well below those of the parts
+    assert np.max(np.asarray(det.score)) < np.min(np.asarray(loc_parts[2].score))
+
+
+def test_verification_undoes_a_180_degree_flip(loc_bank, loc_parts):
+    """Hand the verifier the flipped angle: it reports the true orientation and says so."""
+    images, poses, _, _ = loc_parts
+    fine = verify_bank(LOC)
+    flipped = jnp.asarray(poses[:4, 2] + math.pi, jnp.float32)
+    ver = jax.jit(
+        lambda f, x, th: verify_poses(
+            f, x, th, window_rad=math.radians(5.0), alternatives_rad=(math.pi,)
+        )
+    )(fine, jnp.asarray(images[:4]), flipped)
+    err = np.asarray(pose_errors(ver.pose, jnp.asarray(poses[:4], jnp.float32)))
+    assert np.all(np.degrees(np.abs(err[:, 2])) < 2.0)
+    assert np.all(np.asarray(ver.flipped))
+    assert np.all(np.asarray(ver.margin) > 0) and np.all(np.isfinite(np.asarray(ver.alt_score)))
+
+
+def test_decide_verdict_orders_the_tests():
+    score = jnp.array([0.1, 0.5, 0.5, 0.5])
+    margin = jnp.array([0.5, 0.01, 0.2, jnp.inf])
+    got = np.asarray(decide_verdict(score, margin, jnp.float32(0.3), jnp.float32(0.05)))
+    assert got.tolist() == [NOT_FOUND, AMBIGUOUS, FOUND, FOUND]
+    assert [VERDICTS[i] for i in got] == ["not_found", "ambiguous", "found", "found"]
+
+
+def test_score_threshold_is_the_gumbel_quantile():
+    rng = np.random.default_rng(0)
+    mu, beta = 0.3, 0.02
+    x = rng.gumbel(mu, beta, 20000)
+    th = thresholds_from_scores(
+        {"texture": x, "grey": x[:100] - 0.2},
+        np.full(100, 0.9),
+        np.full(100, 0.2),
+        false_alarm=1e-3,
+        margin_fraction=0.25,
+    )
+    exact = mu - beta * math.log(-math.log(1.0 - 1e-3))
+    assert abs(th.score_min - max(exact, x.max())) < 0.1 * beta * 7
+    assert th.margin_min == pytest.approx(0.05)
+    assert th.summary()["separable"]
+
+
+def test_part_free_images_are_part_free_and_varied():
+    imgs = np.asarray(jax.jit(part_free_images, static_argnums=(1, 2))(KEY, LOC, 8))
+    assert imgs.shape == (8, 120, 160) and imgs.dtype == np.float32
+    assert imgs.min() >= 0.0 and imgs.max() <= 1.0
+    std = imgs.std(axis=(1, 2))
+    assert std[2] < 0.05 < std[0]  # grey vs texture (kinds texture, texture, grey, noise)
+
+
+def _write_u8(path, img):
+    cv2.imwrite(str(path), np.round(np.asarray(img) * 255).astype(np.uint8))
+    return str(path)
+
+
+def test_cli_locate_verdicts_and_exit_codes(tmp_path, loc_parts, capsys):
+    from independent_images import empty_images
+
+    from mjxgrip.cli import EXIT_NOT_FOUND, main
+
+    images, poses, _, _ = loc_parts
+    part = _write_u8(tmp_path / "part.png", images[0])
+    empty = _write_u8(tmp_path / "empty.png", empty_images(13, LOC, 1)[0][0])
+    sets = [a for s in LOC_SETS for a in ("--set", s)]
+    out = str(tmp_path / "out")
+    assert main(["locate", part, *sets, "--out", out, "--quiet"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["verdict"] == "found" and res["score"] > res["thresholds"]["score_min"]
+    assert abs(res["pose"]["x_mm"] - 1e3 * poses[0, 0]) < 1.0
+    assert main(["locate", empty, *sets, "--out", out, "--quiet"]) == EXIT_NOT_FOUND
+    res = json.loads(capsys.readouterr().out)
+    assert res["verdict"] == "not_found"
+    assert (
+        json.loads((tmp_path / "out" / "empty_locate.json").read_text())["verdict"] == "not_found"
+    )
+
+
+def test_cli_locate_bad_inputs_say_what_is_wrong(tmp_path, capsys):
+    from mjxgrip.cli import main
+
+    sets = [a for s in LOC_SETS for a in ("--set", s)]
+    garbage = tmp_path / "notes.png"
+    garbage.write_bytes(b"this is not a PNG")
+    small = _write_u8(tmp_path / "small.png", np.zeros((50, 60), np.float32))
+    cases = [
+        (str(tmp_path), "is a directory"),
+        (str(tmp_path / "missing.png"), "image not found"),
+        (str(garbage), "could not be decoded"),
+        (small, r"60x50 \(WxH\) but the camera .* is 160x120"),
+    ]
+    for path, msg in cases:
+        assert main(["locate", path, *sets, "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err
+        assert re.search(msg, err), err
+        assert "mjxgrip locate: error:" in err

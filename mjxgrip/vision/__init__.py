@@ -63,6 +63,7 @@ from mjxgrip.vision.report import (
     locate_report,
     matcher_work,
     measure_runtime,
+    read_image,
     vision_report,
 )
 from mjxgrip.vision.templates import (
@@ -74,6 +75,15 @@ from mjxgrip.vision.templates import (
     num_templates_for_step,
     take_templates,
     template_angles,
+)
+from mjxgrip.vision.verdict import (
+    VERDICTS,
+    VerdictThresholds,
+    calibrate_verdict,
+    decide_verdict,
+    part_free_images,
+    verify_bank,
+    verify_poses,
 )
 
 __all__ = [
@@ -122,6 +132,14 @@ __all__ = [
     "calibrate_cli",
     "calibrate_from_images",
     "locate_report",
+    "read_image",
+    "VERDICTS",
+    "VerdictThresholds",
+    "calibrate_verdict",
+    "decide_verdict",
+    "part_free_images",
+    "verify_bank",
+    "verify_poses",
     "matcher_work",
     "measure_runtime",
     "vision_report",

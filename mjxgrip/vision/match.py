@@ -54,12 +54,20 @@ class Detection(NamedTuple):
       pose_template: (B, 3) the same with theta = the best template's angle (before refinement).
       score: (B,) best NCC score.
       index: (B,) int32 best template index.
+      alt_score, margin, flipped, verdict: None from the matcher; `locate_poses` sets them
+        (see `mjxgrip.vision.verdict.locate_images`): the best score of the near-symmetric
+        alternatives (B,), score - alt_score (B,), whether an alternative won (B,) bool, and the
+        verdict code (B,) int32 (0 found, 1 not_found, 2 ambiguous).
     """
 
     pose: jax.Array
     pose_template: jax.Array
     score: jax.Array
     index: jax.Array
+    alt_score: jax.Array | None = None
+    margin: jax.Array | None = None
+    flipped: jax.Array | None = None
+    verdict: jax.Array | None = None
 
 
 def wrap_angle(a: jax.Array) -> jax.Array:
@@ -491,30 +499,66 @@ def _validate_host_images(images, height: int, width: int) -> np.ndarray:
 
 
 _LOCATORS: dict = {}
+_VERIFY_BANKS: dict = {}
+_THRESHOLDS: dict = {}
 
 
-def locate_poses(task: TaskSpec, images, *, bank: TemplateBank | None = None) -> Detection:
-    """Locate the part in user images with the task's matcher (host-level: validates the images,
-    builds the bank for `vision.theta_step_deg` if none is given, compiles once per task).
+def _locator(task: TaskSpec):
+    fn = _LOCATORS.get(task)
+    if fn is None:
+        from mjxgrip.vision.verdict import locate_images
+
+        fn = _LOCATORS[task] = jax.jit(
+            lambda b, fb, x, smin, mmin: locate_images(task, b, fb, x, smin, mmin)
+        )
+    return fn
+
+
+def locate_poses(
+    task: TaskSpec,
+    images,
+    *,
+    bank: TemplateBank | None = None,
+    fine_bank: TemplateBank | None = None,
+    thresholds=None,
+) -> Detection:
+    """Locate the part in user images with the task's matcher, verify each pose against its
+    near-symmetric alternatives and give the verdict (host-level: validates the images, builds
+    the banks and calibrates the verdict once per task, compiles once per task).
 
     Args:
-      task: the task (camera, part, matcher).
+      task: the task (camera, part, matcher, `verify_step_deg`, `symmetry_deg`, `verdict_*`).
       images: (H, W) or (B, H, W) float32 in [0, 1] (numpy or JAX).
       bank: an existing template bank (default: built from the task).
+      fine_bank: an existing verification bank (default: `verify_bank(task)`).
+      thresholds: a `VerdictThresholds` (default: `calibrate_verdict` on the task, cached).
 
     Returns:
-      A `Detection` with a leading batch axis.
+      A `Detection` with a leading batch axis and its verdict fields set.
 
     Raises:
       TypeError / ValueError: wrong dtype or shape, empty, NaN / inf, or out-of-range pixels.
     """
     from mjxgrip.vision.templates import build_template_bank
+    from mjxgrip.vision.verdict import calibrate_verdict, verify_bank
 
     spec = task.vision
     images = _validate_host_images(images, spec.image_height_px, spec.image_width_px)
     if bank is None:
         bank = build_template_bank(task)
-    fn = _LOCATORS.get(task)
-    if fn is None:
-        fn = _LOCATORS[task] = jax.jit(lambda b, x: match_templates(task, b, x))
-    return fn(bank, jnp.asarray(images))
+    if fine_bank is None and spec.verify_step_deg > 0:
+        fine_bank = _VERIFY_BANKS.get(task)
+        if fine_bank is None:
+            fine_bank = _VERIFY_BANKS[task] = verify_bank(task)
+    fn = _locator(task)
+    cal_key = (task, bank.num_templates, bank.step_rad)
+    if thresholds is None:
+        thresholds = _THRESHOLDS.get(cal_key)
+    if thresholds is None:
+        inf = jnp.float32(jnp.inf)
+        thresholds = _THRESHOLDS[cal_key] = calibrate_verdict(
+            jax.random.key(spec.seed), task, lambda x: fn(bank, fine_bank, x, inf, inf)
+        )
+    smin = jnp.float32(thresholds.score_min)
+    mmin = jnp.float32(thresholds.margin_min)
+    return fn(bank, fine_bank, jnp.asarray(images), smin, mmin)

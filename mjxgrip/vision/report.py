@@ -32,7 +32,14 @@ from mjxgrip.vision.match import _validate_host_images, locate_poses, match_temp
 from mjxgrip.vision.opencv import opencv_bank, opencv_match
 from mjxgrip.vision.templates import build_template_bank, match_layout
 
-__all__ = ["matcher_work", "measure_runtime", "vision_report", "locate_report", "draw_detections"]
+__all__ = [
+    "matcher_work",
+    "measure_runtime",
+    "vision_report",
+    "read_image",
+    "locate_report",
+    "draw_detections",
+]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -201,14 +208,14 @@ def draw_detections(
 ) -> np.ndarray:
     """A BGR uint8 overlay of the part outline at each named pose ({"truth": pose, ...}).
 
-    Colours: truth green, detection red, anything else blue.
+    Colours: truth green, detection red, ambiguous orange, anything else blue.
     """
     import cv2
 
     img = (np.clip(image, 0, 1) * 255).astype(np.uint8)
     img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
     bgr = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-    colours = {"truth": (0, 200, 0), "detection": (0, 0, 255)}
+    colours = {"truth": (0, 200, 0), "detection": (0, 0, 255), "ambiguous": (0, 165, 255)}
     for name, pose in poses.items():
         col = colours.get(name, (255, 128, 0))
         for poly in _outline_polygons(task, np.asarray(pose, float)):
@@ -400,46 +407,97 @@ def vision_report(task: TaskSpec, out_dir: Path, *, progress: bool = True) -> di
 # mjxgrip locate
 
 
-def locate_report(image_path: str, task: TaskSpec, out_dir: Path) -> dict:
-    """`mjxgrip locate IMAGE`: the part's pose in a photo taken with the calibrated camera.
-
-    Writes out_dir/<stem>_locate.png (outline at the detected pose, red) and
-    out_dir/<stem>_locate.json.
-
-    Returns:
-      {"image", "pose": {"x_mm", "y_mm", "theta_deg"}, "theta_template_deg", "score",
-       "template_index", "num_templates", "files"}.
+def read_image(image_path: str, task: TaskSpec) -> np.ndarray:
+    """A photo as (1, H, W) float32 in [0, 1] (8- or 16-bit, grey or colour), checked against the
+    camera's image size.
 
     Raises:
-      FileNotFoundError: no such image. ValueError: unreadable image or a size other than the
-      camera's (vision.image_width_px x image_height_px).
+      FileNotFoundError: no such file. IsADirectoryError: the path is a directory.
+      PermissionError: the file cannot be read. ValueError: not a decodable image, or a size other
+      than the camera's (vision.image_width_px x image_height_px).
     """
     import cv2
 
     p = Path(image_path)
-    if not p.is_file():
-        raise FileNotFoundError(f"image not found: {str(image_path)!r}")
+    name = repr(str(image_path))
+    if p.is_dir():
+        raise IsADirectoryError(
+            f"IMAGE {name} is a directory; give one image file (PNG, JPEG, TIFF, BMP)"
+        )
+    if not p.exists():
+        raise FileNotFoundError(f"image not found: {name}")
+    if not os.access(p, os.R_OK):
+        raise PermissionError(f"image {name} is not readable (permission denied)")
+    if p.stat().st_size == 0:
+        raise ValueError(f"image {name} is an empty file (0 bytes)")
     raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     if raw is None or raw.size == 0:
-        raise ValueError(f"{str(image_path)!r} is not a readable image")
+        raise ValueError(
+            f"image {name} could not be decoded: not an image format OpenCV reads "
+            "(PNG, JPEG, TIFF, BMP, ...) or a damaged file"
+        )
     if raw.ndim == 3:
         raw = cv2.cvtColor(raw, cv2.COLOR_BGRA2GRAY if raw.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if raw.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"image {name} has {raw.dtype} pixels: only 8- or 16-bit images")
+    w, h = task.vision.image_width_px, task.vision.image_height_px
+    if raw.shape != (h, w):
+        raise ValueError(
+            f"image {name} is {raw.shape[1]}x{raw.shape[0]} (WxH) but the camera "
+            f"(vision.image_width_px x image_height_px) is {w}x{h}: use the calibrated camera's "
+            "full-size images, or set the camera keys for this size"
+        )
     scale = 65535.0 if raw.dtype == np.uint16 else 255.0
     img = raw.astype(np.float32) / scale
-    img = _validate_host_images(img, task.vision.image_height_px, task.vision.image_width_px)
+    return _validate_host_images(img, h, w)
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def locate_report(image_path: str, task: TaskSpec, out_dir: Path) -> dict:
+    """`mjxgrip locate IMAGE`: the part's pose in a photo taken with the calibrated camera, with
+    the verdict found / not_found / ambiguous (see `mjxgrip.vision.verdict`).
+
+    Writes out_dir/<stem>_locate.png (outline at the pose: red when found, orange when ambiguous,
+    none when not found) and out_dir/<stem>_locate.json.
+
+    Returns:
+      {"image", "verdict", "pose": {"x_mm", "y_mm", "theta_deg"}, "theta_template_deg",
+       "score", "alt_score", "margin", "flipped_by_verification", "thresholds", "num_templates",
+       "files"}; the pose is the best one even when the verdict is not "found".
+
+    Raises:
+      see `read_image`.
+    """
+    import cv2
+
+    from mjxgrip.vision.match import _THRESHOLDS
+    from mjxgrip.vision.verdict import VERDICTS
+
+    p = Path(image_path)
+    img = read_image(image_path, task)
     bank = build_template_bank(task)
     det = locate_poses(task, img, bank=bank)
+    thresholds = _THRESHOLDS[(task, bank.num_templates, bank.step_rad)]
+    verdict = VERDICTS[int(det.verdict[0])]
     pose = np.asarray(det.pose[0], float)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     png = out_dir / f"{p.stem}_locate.png"
-    cv2.imwrite(str(png), draw_detections(task, img[0], {"detection": pose}))
+    drawn = {"found": {"detection": pose}, "ambiguous": {"ambiguous": pose}}.get(verdict, {})
+    cv2.imwrite(str(png), draw_detections(task, img[0], drawn))
     result = {
         "image": str(p),
+        "verdict": verdict,
         "pose": {"x_mm": 1e3 * pose[0], "y_mm": 1e3 * pose[1], "theta_deg": math.degrees(pose[2])},
         "theta_template_deg": math.degrees(float(det.pose_template[0, 2])),
         "score": float(det.score[0]),
-        "template_index": int(det.index[0]),
+        "alt_score": _finite(float(det.alt_score[0])),
+        "margin": _finite(float(det.margin[0])),
+        "flipped_by_verification": bool(det.flipped[0]),
+        "thresholds": thresholds.summary(),
         "num_templates": int(bank.num_templates),
         "files": [png.name, f"{p.stem}_locate.json"],
     }
