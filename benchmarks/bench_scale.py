@@ -67,7 +67,7 @@ def _counts(num_local: int) -> list[int]:
 def _task(short: bool) -> config.TaskSpec:
     if not short:
         return config.TaskSpec()
-    sim = config.SimSpec(approach_s=0.004, close_s=0.2, lift_s=0.08, hold_s=0.02, lift_mm=6.0)
+    sim = config.SimSpec(close_s=0.2, lift_s=0.08, hold_s=0.02, lift_mm=6.0)
     return config.TaskSpec(sim=sim)
 
 

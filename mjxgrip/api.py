@@ -494,6 +494,8 @@ def _rollouts(ctx: TaskContext, finger: geometry.FingerParams, perts: jax.Array)
         jax.ShapeDtypeStruct((d, p, nq), f32),
         jax.ShapeDtypeStruct((d, p, nv), f32),
         jax.ShapeDtypeStruct((d, p), f32),
+        jax.ShapeDtypeStruct((d, p, 3), f32),
+        jax.ShapeDtypeStruct((d, p), f32),
     )
 
     def host(finger_np, perts_np):
@@ -720,7 +722,19 @@ def _plot_outcome_map(path: Path, aligned, status, grid_shape, spec, box, title:
     fig.colorbar(im, ax=axes[0])
     mid = grid_shape[0] // 2
     cls = st[mid]  # (ny, nt) at dx = 0
-    cmap = matplotlib.colors.ListedColormap(["#2a9d8f", "#e9c46a", "#f4a261", "#e76f51", "#6d597a"])
+    # one colour per grasp.Status, in its order (SUCCESS: success but misaligned)
+    colour = {
+        grasp.Status.SUCCESS: "#2a9d8f",
+        grasp.Status.SLIPPED: "#e9c46a",
+        grasp.Status.DROPPED: "#f4a261",
+        grasp.Status.MISSED: "#e76f51",
+        grasp.Status.SIM_FAILURE: "#6d597a",
+        grasp.Status.NOT_LIFTED: "#b5838d",
+        grasp.Status.UNSETTLED: "#9c6644",
+        grasp.Status.APPROACH_COLLISION: "#adb5bd",
+    }
+    status_colours = [colour[s] for s in grasp.Status]
+    cmap = matplotlib.colors.ListedColormap(status_colours)
     ext2 = [ext[0], ext[1], ys[0] * 1e3 - 0.5, ys[-1] * 1e3 + 0.5]
     shown = np.where(np.asarray(aligned).reshape(grid_shape)[mid], -1, cls)
     cmap2 = matplotlib.colors.ListedColormap(["#1d3557"] + list(cmap.colors))
@@ -729,14 +743,16 @@ def _plot_outcome_map(path: Path, aligned, status, grid_shape, spec, box, title:
         origin="lower",
         aspect="auto",
         extent=ext2,
-        vmin=0,
-        vmax=5,
+        vmin=-0.5,
+        vmax=len(cmap2.colors) - 0.5,
         cmap=cmap2,
         interpolation="nearest",
     )
     axes[1].set_xlabel("perturbation dtheta [deg]")
     axes[1].set_ylabel("perturbation dy (lateral) [mm]")
-    names = ["aligned", "success, misaligned", "slipped", "dropped", "missed", "sim failure"]
+    names = ["aligned", "success, misaligned"] + [
+        s.name.lower().replace("_", " ") for s in list(grasp.Status)[1:]
+    ]
     handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in cmap2.colors]
     axes[1].legend(handles, names, fontsize=7, loc="upper right")
     axes[1].set_title("outcome at dx = 0")
@@ -903,7 +919,7 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
     # the part's height in the hand at the end of the hold (part origin - the hand's grasp
     # height, grasp._in_hand's 4th component) and its change against the nominal grasp
     z_hold = np.asarray(_in_hand_host(sc, task, np.asarray(snaps.qpos_hold, np.float32)))[0, :, 3]
-    err_z = np.where(np.isfinite(err[:, 0]), z_hold - z_hold[centre], np.nan)
+    err_z = np.asarray(outc.err_z)[0]  # its change against the nominal grasp
     rows = [
         "dx_mm,dy_mm,dtheta_deg,status,aligned,err_x_mm,err_y_mm,err_theta_deg,err_tilt_deg,"
         "err_z_mm,z_in_hand_mm"

@@ -210,8 +210,13 @@ class SimSpec:
     # only while friction < cot(alpha), and its capture shrinks as friction grows.
     friction_finger: float = 0.4
     friction_table: float = 0.3  # part <-> table sliding friction
-    approach_s: float = 0.08
-    close_s: float = 0.3
+    # Schedule. Each rollout starts with the jaws 1 mm clear of the displaced part (their free
+    # travel is not simulated) and the hand at its grasp height (approach_s = 0: a descent of
+    # fingers that clear the part touches nothing); a part the open jaws do not clear is an
+    # approach collision. The close covers 1 mm + seating in a groove at 50 mm/s and the force's
+    # rise to its clamp (1000 N/s).
+    approach_s: float = 0.0
+    close_s: float = 0.2
     lift_s: float = 0.3
     hold_s: float = 0.2
     lift_mm: float = 30.0
@@ -294,11 +299,15 @@ class PerturbSpec:
 
 @dataclasses.dataclass(frozen=True)
 class AlignSpec:
-    """Tolerances of the final in-hand pose against the expected (nominal) one."""
+    """Tolerances of the final in-hand pose against the expected (nominal) one, per degree of
+    freedom; the same tolerances bound how far the part may move in the hand over the lift and
+    hold before the grasp counts as slipped."""
 
     tol_x_mm: float = 0.5
     tol_y_mm: float = 0.5
-    tol_theta_deg: float = 1.0
+    tol_z_mm: float = 0.5  # height in the hand (slip along the fingers)
+    tol_theta_deg: float = 1.0  # yaw (modulo the part's symmetry)
+    tol_tilt_deg: float = 1.0  # tilt of the part's vertical axis
     target_rate: float = 0.99  # "can compensate" threshold on the compensation rate
     # evaluate_batch: grasps drawn from each design's vision error distribution (the grid adds
     # its own: 5 x 9 x 11 = 495 by default, so 529 more make 1024 grasps per design)
@@ -311,7 +320,7 @@ class AlignSpec:
     runtime_per_template_s: float = 0.0
 
     def __post_init__(self):
-        for name in ("tol_x_mm", "tol_y_mm", "tol_theta_deg"):
+        for name in ("tol_x_mm", "tol_y_mm", "tol_z_mm", "tol_theta_deg", "tol_tilt_deg"):
             _check_range("align", name, getattr(self, name), 1e-6, 100.0)
         _check_range("align", "target_rate", self.target_rate, 0.0, 1.0)
         _check_range("align", "num_compensation_grasps", self.num_compensation_grasps, 1, 10**7)

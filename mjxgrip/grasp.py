@@ -50,6 +50,7 @@ __all__ = [
     "initial_qpos",
     "part_reach",
     "jaw_start_m",
+    "start_state",
     "simulate_c",
     "c_warnings",
     "simulate_mjx",
@@ -67,13 +68,31 @@ __all__ = [
 
 
 class Status(enum.IntEnum):
-    """Outcome classes of one rollout."""
+    """Outcome classes of one rollout.
 
-    SUCCESS = 0  # lifted and held
-    SLIPPED = 1  # lifted, but moved in the hand during the hold
-    DROPPED = 2  # the jaws closed on the part, but it was not lifted
+    Never grasped: MISSED, NOT_LIFTED, APPROACH_COLLISION. Grasped but not held as it should be:
+    DROPPED, SLIPPED, UNSETTLED. Only SUCCESS can be aligned.
+    """
+
+    SUCCESS = 0  # lifted, held still over the hold window, no slip in any direction
+    SLIPPED = 1  # lifted, but moved in the hand (x, y, z, yaw) over the lift and hold
+    DROPPED = 2  # lifted with the hand, then lost before the end of the hold
     MISSED = 3  # the jaws closed fully without the part between them
     SIM_FAILURE = 4  # NaN, blow-up, or the part far from the hand
+    NOT_LIFTED = 5  # the jaws stopped short of closed (on the part, or too weak to move), but
+    # the part never left the table with the hand
+    UNSETTLED = 6  # in the hand, but still moving in it (or the jaws still moving) at the end
+    APPROACH_COLLISION = 7  # the open jaws do not clear the displaced part: a finger lands on it
+
+
+# A hold is settled when, over its last half (HOLD_WINDOW of the hold phase), the part's speed
+# relative to the hand stays below SETTLED_SPEED_M_S, its angular speed below
+# SETTLED_ANG_SPEED_RAD_S and the jaw moves less than SETTLED_JAW_TRAVEL_M (a held part creeps
+# at um/s; a rattling grip moves the jaw by a millimetre).
+HOLD_WINDOW = 0.5
+SETTLED_SPEED_M_S = 2e-3
+SETTLED_ANG_SPEED_RAD_S = 0.05
+SETTLED_JAW_TRAVEL_M = 5e-5
 
 
 class Snapshots(NamedTuple):
@@ -85,6 +104,13 @@ class Snapshots(NamedTuple):
     qvel_hold: jax.Array  # (..., nv) at the end of the hold
     time_hold: jax.Array  # (...,) simulated time at the end; C MuJoCo resets an unstable
     # simulation to t = 0, so a short time flags a blow-up there
+    # (..., 3) over the hold window (`hold_window_steps`): the largest speed of the part relative
+    # to the hand (m/s), the largest angular speed of the part (rad/s), the jaw's travel (m);
+    # None: not recorded (no settled check)
+    hold_motion: jax.Array | None = None
+    # (...,) the open jaws' face-to-part clearance at the start (m): < 0 when a finger would land
+    # on the displaced part (APPROACH_COLLISION); None: not checked
+    jaw_clearance: jax.Array | None = None
 
 
 class Outcomes(NamedTuple):
@@ -97,6 +123,7 @@ class Outcomes(NamedTuple):
     tilt_rad: jax.Array  # in-hand tilt change vs the nominal grasp
     aligned: jax.Array  # bool: success and within the AlignSpec tolerances
     in_hand: jax.Array  # (..., 3) final in-hand pose [x_m, y_m, yaw_rad]
+    err_z: jax.Array | None = None  # (...,) final in-hand height vs the nominal grasp (m)
 
 
 class AlignMetrics(NamedTuple):
@@ -165,14 +192,17 @@ def phase_steps(task: TaskSpec) -> tuple[int, int, int, int]:
     """Steps of approach, close, lift and hold."""
     dt = task.sim.timestep_s
     n = lambda s: max(1, int(round(s / dt)))  # noqa: E731
-    return n(task.sim.approach_s), n(task.sim.close_s), n(task.sim.lift_s), n(task.sim.hold_s)
+    # no approach phase at approach_s = 0: the hand then starts at its grasp height
+    na = int(round(task.sim.approach_s / dt))
+    return na, n(task.sim.close_s), n(task.sim.lift_s), n(task.sim.hold_s)
 
 
 def control_schedule(task: TaskSpec) -> np.ndarray:
     """The open-loop control table, (T, nu) float32, columns [lift target m, left, right jaw
     speed m/s].
 
-    Approach: the hand descends from APPROACH_HEIGHT_M to its grasp height, jaws still. Close,
+    Approach (none at `approach_s = 0`, the default): the hand descends from APPROACH_HEIGHT_M
+    to its grasp height, jaws still. Close,
     lift and hold: each jaw servo's target (its actuator's activation, started at the jaw's
     start opening, `jaw_start_m`) runs closed at `close_speed_mm_s` up to its range past the
     closed stop, so a blocked jaw's servo saturates at the design's force clamp. Lift: a smooth
@@ -180,8 +210,7 @@ def control_schedule(task: TaskSpec) -> np.ndarray:
     """
     na, nc, nl, nh = phase_steps(task)
     lift = task.sim.lift_mm * 1e-3
-    h0 = scene_lib.APPROACH_HEIGHT_M
-    approach = np.linspace(h0, 0.0, na)
+    approach = np.linspace(scene_lib.approach_height_m(task), 0.0, na)
     ramp = 0.5 - 0.5 * np.cos(np.linspace(0.0, math.pi, nl))
     z = np.concatenate([approach, np.zeros(nc), lift * ramp, np.full(nh, lift)])
     speed = task.sim.close_speed_mm_s * 1e-3
@@ -205,11 +234,29 @@ def jaw_start_m(opening_m: jax.Array, half_stroke_m: jax.Array, reach_m: jax.Arr
     perturbed pose), so a rollout does not simulate the jaws' free travel. A part that the open
     jaws do not clear starts them fully open."""
     start = opening_m / 2 - reach_m - scene_lib.JAW_START_CLEARANCE_M
-    return jnp.clip(start, 0.0, half_stroke_m)
+    xp = jnp if isinstance(start, jax.Array) else np  # numpy stays on the host (C engine)
+    return xp.clip(start, 0.0, half_stroke_m)
+
+
+def start_state(
+    scene: scene_lib.Scene, params: geometry.FingerParams, perturbations: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Host-side start of C-engine rollouts of ONE design (unbatched `params`) and perturbations
+    (P, 3): qpos (P, nq) with the jaws at `jaw_start_m`, the jaw servos' activations (P, na) (the
+    servo targets, at the jaws) and the open jaws' face-to-part clearance (P,) (m)."""
+    perts = np.asarray(perturbations, np.float32).reshape(-1, 3)
+    qpos = np.asarray(_initial_qpos_host(scene, perts), np.float64)
+    reach = np.asarray(_part_reach_host(scene, perts), np.float64)
+    opening = float(np.asarray(params.jawdist) + np.asarray(params.stroke))
+    start = jaw_start_m(opening, float(np.asarray(params.stroke)) / 2, reach)
+    qpos[:, list(scene.finger_qpos_adr)] = start[:, None]
+    act = np.repeat(start[:, None], scene.model.na, axis=1)
+    return qpos, act, opening / 2 - reach
 
 
 def initial_qpos(scene: scene_lib.Scene, perturbations: jax.Array) -> jax.Array:
-    """Initial qpos for each perturbation, (P, nq): part displaced, hand at approach height."""
+    """Initial qpos for each perturbation, (P, nq): part displaced, hand at its start height
+    (`scene.approach_height_m` above the grasp height), jaws open."""
     p = jnp.asarray(perturbations, jnp.float32)
     base = jnp.asarray(scene.model.qpos0, jnp.float32)
     half = p[:, 2] / 2
@@ -218,7 +265,7 @@ def initial_qpos(scene: scene_lib.Scene, perturbations: jax.Array) -> jax.Array:
     a = scene.part_qpos_adr
     q = jnp.broadcast_to(base, (p.shape[0], base.shape[0]))
     q = q.at[:, a : a + 3].set(pos).at[:, a + 3 : a + 7].set(quat)
-    return q.at[:, scene.lift_qpos_adr].set(scene_lib.APPROACH_HEIGHT_M)
+    return q.at[:, scene.lift_qpos_adr].set(scene.approach_height_m)
 
 
 _initial_qpos_host = host_jit(initial_qpos, static_argnums=0)  # the C engine's path
@@ -232,6 +279,34 @@ _part_reach_host = host_jit(part_reach, static_argnums=0)
 def _phase_ends(task: TaskSpec) -> tuple[int, int, int]:
     na, nc, nl, nh = phase_steps(task)
     return na + nc - 1, na + nc + nl - 1, na + nc + nl + nh - 1
+
+
+def hold_window_steps(task: TaskSpec) -> tuple[int, int]:
+    """First and last step (inclusive) of the hold window: the hold phase's last HOLD_WINDOW."""
+    na, nc, nl, nh = phase_steps(task)
+    last = na + nc + nl + nh - 1
+    return last - max(1, int(round(HOLD_WINDOW * nh))) + 1, last
+
+
+def _hold_motion_np(state: np.ndarray, model: mujoco.MjModel, scene, task) -> np.ndarray:
+    """`Snapshots.hold_motion` from full C states (n, T, nstate) (FULLPHYSICS layout)."""
+    first, last = hold_window_steps(task)
+    qpos_off = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME)
+    qvel_off = qpos_off + model.nq
+    w = state[:, first : last + 1]
+    dof = scene.part_dof_adr
+    vel = w[..., qvel_off + dof : qvel_off + dof + 3].copy()
+    vel[..., 2] -= w[..., qvel_off + scene.lift_dof_adr]
+    ang = w[..., qvel_off + dof + 3 : qvel_off + dof + 6]
+    jaw = w[..., qpos_off + scene.finger_qpos_adr[0]]
+    return np.stack(
+        [
+            np.linalg.norm(vel, axis=-1).max(-1),
+            np.linalg.norm(ang, axis=-1).max(-1),
+            jaw.max(-1) - jaw.min(-1),
+        ],
+        -1,
+    )
 
 
 # MuJoCo's C warnings (mju_warning) go to one process-wide handler. By default it prints them to
@@ -340,25 +415,26 @@ def simulate_c(
     nstate = mujoco.mj_stateSize(m0, spec)
     qpos_off = mujoco.mj_stateSize(m0, mujoco.mjtState.mjSTATE_TIME)
     qvel_off = qpos_off + m0.nq
-    qpos0 = _initial_qpos_host(scene, perts.reshape(-1, 3)).astype(np.float64)
-    reach = np.asarray(_part_reach_host(scene, perts.reshape(-1, 3)), np.float64)
-    opening = np.repeat(np.asarray(params.jawdist + params.stroke, np.float64), num_perts)
-    half_stroke = np.repeat(np.asarray(params.stroke, np.float64) / 2, num_perts)
-    start = np.clip(opening / 2 - reach - scene_lib.JAW_START_CLEARANCE_M, 0.0, half_stroke)
     d = datas[0]
-    init = np.empty((qpos0.shape[0], nstate))
-    for i, q in enumerate(qpos0):
-        mujoco.mj_resetData(m0, d)
-        d.qpos[:] = q
-        d.qpos[list(scene.finger_qpos_adr)] = start[i]
-        d.act[:] = start[i]
-        mujoco.mj_getState(m0, d, init[i], spec)
+    init = np.empty((num_designs * num_perts, nstate))
+    clearance = np.empty(num_designs * num_perts)
+    for k in range(num_designs):
+        one = jax.tree_util.tree_map(lambda x, k=k: x[k], params)
+        qpos0, act0, clearance[k * num_perts : (k + 1) * num_perts] = start_state(
+            scene, one, perts[k]
+        )
+        for i, (q, act) in enumerate(zip(qpos0, act0, strict=True)):
+            mujoco.mj_resetData(m0, d)
+            d.qpos[:] = q
+            d.act[:] = act
+            mujoco.mj_getState(m0, d, init[k * num_perts + i], spec)
     ctrl = control_schedule(task).astype(np.float64)[None]
     ends = _phase_ends(task)
     total = num_designs * num_perts
     out = np.empty((total, 3, m0.nq))
     qvel = np.empty((total, m0.nv))
     times = np.empty(total)
+    motion = np.empty((total, 3))
     # one simulate_c at a time: `mujoco.rollout`'s persistent thread pool is shared by the
     # process and crashed when two threads rolled out at once (the workflow's Fig. 1 beside
     # the C engine's final evaluation); the warnings collected are then this call's own
@@ -371,6 +447,7 @@ def simulate_c(
                 out[start:stop, k] = state[:, e, qpos_off : qpos_off + m0.nq]
             qvel[start:stop] = state[:, ends[-1], qvel_off : qvel_off + m0.nv]
             times[start:stop] = state[:, ends[-1], 0]
+            motion[start:stop] = _hold_motion_np(state, m0, scene, task)
             if progress is not None:
                 progress(stop - start)
     _raise_c_warnings(messages)
@@ -381,6 +458,8 @@ def simulate_c(
         qpos_hold=out[:, 2].reshape(shape + (-1,)),
         qvel_hold=qvel.reshape(shape + (-1,)),
         time_hold=times.reshape(shape),
+        hold_motion=motion.reshape(shape + (3,)),
+        jaw_clearance=clearance.reshape(shape),
     )
 
 
@@ -492,29 +571,53 @@ def simulate_mjx(
 
     left, right = scene.finger_qpos_adr
     right_body, joint = scene.finger_body_ids[1], scene.finger_joint_ids[0]
+    dof, lift_dof = scene.part_dof_adr, scene.lift_dof_adr
+    window_start = hold_window_steps(task)[0]
 
     def one(m, pert):
         qpos0 = initial_qpos(scene, pert[None])[0]
         # the design's opening and stroke, from its (batched) model fields
-        start = jaw_start_m(
-            2 * m.body_pos[right_body, 0], m.jnt_range[joint, 1], part_reach(scene, pert[None])[0]
-        )
+        reach = part_reach(scene, pert[None])[0]
+        clearance = m.body_pos[right_body, 0] - reach  # the design's opening / 2 - reach
+        start = jaw_start_m(2 * m.body_pos[right_body, 0], m.jnt_range[joint, 1], reach)
         qpos0 = qpos0.at[left].set(start).at[right].set(start)
         d = mjx.make_data(m) if data is None else data
         d = d.replace(qpos=qpos0, act=jnp.full_like(d.act, start))
         snaps0 = jnp.zeros((3,) + qpos0.shape, qpos0.dtype)
+        # hold window: max relative speed, max angular speed, jaw min and max
+        motion0 = jnp.array([0.0, 0.0, jnp.inf, -jnp.inf], qpos0.dtype)
 
-        # One scan over the whole schedule (one compiled step); the phase-end states are kept in
-        # the carry rather than stacked per step, so memory stays O(batch).
+        # One scan over the whole schedule (one compiled step); the phase-end states and the
+        # hold window's extremes are kept in the carry rather than stacked per step, so memory
+        # stays O(batch).
         def step(carry, xs):
-            d, snaps = carry
+            d, snaps, motion = carry
             t, u = xs
             d = mjx.step(m, d.replace(ctrl=u))
             snaps = jnp.where((t == ends)[:, None], d.qpos[None], snaps)
-            return (d, snaps), None
+            vel = d.qvel[dof : dof + 3].at[2].add(-d.qvel[lift_dof])
+            jaw = d.qpos[left]
+            now = jnp.stack(
+                [
+                    jnp.linalg.norm(vel),
+                    jnp.linalg.norm(d.qvel[dof + 3 : dof + 6]),
+                    jaw,
+                    jaw,
+                ]
+            )
+            new = jnp.concatenate(
+                [
+                    jnp.maximum(motion[:2], now[:2]),
+                    jnp.minimum(motion[2:3], now[2:3]),
+                    jnp.maximum(motion[3:], now[3:]),
+                ]
+            )
+            motion = jnp.where(t >= window_start, new, motion)
+            return (d, snaps, motion), None
 
         steps = jnp.arange(ctrl.shape[0], dtype=jnp.int32)
-        (d, snaps), _ = jax.lax.scan(step, (d, snaps0), (steps, ctrl))
+        (d, snaps, motion), _ = jax.lax.scan(step, (d, snaps0, motion0), (steps, ctrl))
+        hold_motion = jnp.stack([motion[0], motion[1], motion[3] - motion[2]])
         qvel = d.qvel
         if _is_warp(m):
             # MuJoCo Warp drops the contacts or constraint rows that do not fit its buffers
@@ -523,7 +626,7 @@ def simulate_mjx(
             # SIM_FAILURE in `classify`.
             lost = (d._impl.overflow & _warp_lost_physics()) != 0
             qvel = jnp.where(lost, jnp.nan, qvel)
-        return Snapshots(snaps[0], snaps[1], snaps[2], qvel, d.time)
+        return Snapshots(snaps[0], snaps[1], snaps[2], qvel, d.time, hold_motion, clearance)
 
     def per_design(m, p):
         return jax.vmap(one, in_axes=(None, 0))(m, p)
@@ -750,55 +853,89 @@ def classify(
         None compares against the hand centre with zero yaw instead.
 
     The yaw error is taken modulo the part's symmetry (`part.symmetry`, `yaw_period_rad`; an
-    axial part has none), and the tilt is checked against `align.tol_theta_deg` in every case.
+    axial part has none); the tilt (`align.tol_tilt_deg`) and the height in the hand
+    (`align.tol_z_mm`) are checked in every case. Statuses: see `Status`; slip is judged over
+    the lift and the hold in x, y, z and yaw (the `align` tolerances), settling over the hold
+    window (`Snapshots.hold_motion`), an approach collision from `Snapshots.jaw_clearance`.
 
     Returns:
       Outcomes with leading shape (D, P).
     """
     qpos_c, qpos_l, qpos_h = (jnp.asarray(x, jnp.float32) for x in snaps[:3])
     a = scene.part_qpos_adr
+    al = task.align
     lift = task.sim.lift_mm * 1e-3
+    part_l = _finite_part_position(scene, qpos_l)
     part_h = _finite_part_position(scene, qpos_h)
-    pose_l = _in_hand(scene, task, qpos_l)
+    pose_c = _in_hand(scene, task, qpos_c)
     pose_h = _in_hand(scene, task, qpos_h)
     kinds = sim_failure_kinds(scene, task, snaps)
     finite = ~kinds["non_finite"]
     failed = functools.reduce(jnp.logical_or, kinds.values())
-    lifted = part_h[..., 2] - scene.part_rest_z_m > 0.5 * lift
+    lifted = part_l[..., 2] - scene.part_rest_z_m > 0.5 * lift  # rose with the hand
+    held = part_h[..., 2] - scene.part_rest_z_m > 0.5 * lift  # still up at the end
     jaw = qpos_c[..., scene.finger_qpos_adr[0]]
     blocked = jaw < jnp.asarray(stroke, jnp.float32)[..., None] / 2 - 5e-4
-    slip = jnp.abs(pose_h[..., :2] - pose_l[..., :2]).max(-1) > 0.5e-3
-    slip |= jnp.abs(_wrap(pose_h[..., 2] - pose_l[..., 2])) > math.radians(1.0)
-    status = jnp.where(
-        failed,
-        Status.SIM_FAILURE,
-        jnp.where(
-            lifted,
-            jnp.where(slip, Status.SLIPPED, Status.SUCCESS),
-            jnp.where(blocked, Status.DROPPED, Status.MISSED),
-        ),
+    # slip: the in-hand pose at the end of the hold against the end of the close (before the
+    # lift), in x, y, z and yaw, each against its tolerance
+    moved = jnp.abs(pose_h - pose_c)
+    moved = moved.at[..., 2].set(jnp.abs(_wrap(pose_h[..., 2] - pose_c[..., 2])))
+    slip_tol = jnp.array(
+        [al.tol_x_mm * 1e-3, al.tol_y_mm * 1e-3, math.radians(al.tol_theta_deg), al.tol_z_mm * 1e-3]
+    )
+    slip = jnp.any(moved > slip_tol, -1)
+    if snaps.hold_motion is not None:
+        mo = jnp.asarray(snaps.hold_motion, jnp.float32)
+        unsettled = (
+            (mo[..., 0] > SETTLED_SPEED_M_S)
+            | (mo[..., 1] > SETTLED_ANG_SPEED_RAD_S)
+            | (mo[..., 2] > SETTLED_JAW_TRAVEL_M)
+        )
+    else:
+        unsettled = jnp.zeros_like(slip)
+    if snaps.jaw_clearance is not None:
+        collide = jnp.asarray(snaps.jaw_clearance, jnp.float32) < 0
+    else:
+        collide = jnp.zeros_like(slip)
+    status = jnp.select(
+        [failed, collide, held & slip, held & unsettled, held, lifted, blocked],
+        [
+            Status.SIM_FAILURE,
+            Status.APPROACH_COLLISION,
+            Status.SLIPPED,
+            Status.UNSETTLED,
+            Status.SUCCESS,
+            Status.DROPPED,
+            Status.NOT_LIFTED,
+        ],
+        Status.MISSED,
     ).astype(jnp.int32)
     quat_h = qpos_h[..., a + 3 : a + 7]
     in_hand = pose_h[..., :3]
+    z_hand = pose_h[..., 3]
     tilt = _tilt(quat_h)
     if nominal is None:
         ref = jnp.zeros_like(in_hand)
         ref_tilt = jnp.zeros_like(tilt)
+        ref_z = jnp.zeros_like(z_hand)
         ref_ok = jnp.ones(status.shape[:-1], bool)
     else:
         ref = in_hand[..., nominal : nominal + 1, :]
         ref_tilt = tilt[..., nominal : nominal + 1]
+        ref_z = z_hand[..., nominal : nominal + 1]
         ref_ok = status[..., nominal] == Status.SUCCESS
     err = in_hand - ref
     # the yaw modulo the part's symmetry (part.symmetry); the tilt below is checked regardless
     err = err.at[..., 2].set(_yaw_error(err[..., 2], yaw_period_rad(task.part)))
     tilt_err = jnp.abs(tilt - ref_tilt)
-    al = task.align
+    err_z = z_hand - ref_z if nominal is not None else jnp.zeros_like(z_hand)
     tol = jnp.array([al.tol_x_mm * 1e-3, al.tol_y_mm * 1e-3, math.radians(al.tol_theta_deg)])
-    within = jnp.all(jnp.abs(err) <= tol, -1) & (tilt_err <= tol[2])
+    within = jnp.all(jnp.abs(err) <= tol, -1)
+    within &= (tilt_err <= math.radians(al.tol_tilt_deg)) & (jnp.abs(err_z) <= al.tol_z_mm * 1e-3)
     aligned = (status == Status.SUCCESS) & within & ref_ok[..., None]
     err = jnp.where(finite[..., None], err, jnp.nan)
-    return Outcomes(status, err, tilt_err, aligned, in_hand)
+    err_z = jnp.where(finite, err_z, jnp.nan)
+    return Outcomes(status, err, tilt_err, aligned, in_hand, err_z)
 
 
 def classify_host(

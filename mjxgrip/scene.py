@@ -61,7 +61,16 @@ __all__ = [
 ]
 
 FINGER_SIDES = ("left", "right")
-APPROACH_HEIGHT_M = 0.010  # the hand starts this far above its grasp height
+APPROACH_HEIGHT_M = 0.010  # with an approach phase, the hand starts this far above its grasp height
+
+
+def approach_height_m(task: TaskSpec) -> float:
+    """Where the hand starts above its grasp height: APPROACH_HEIGHT_M with an approach phase
+    (`sim.approach_s > 0`), else at the grasp height (the jaws start clear of the part, so the
+    descent touches nothing and is not simulated)."""
+    return APPROACH_HEIGHT_M if task.sim.approach_s > 0 else 0.0
+
+
 # Jaw servo (each jaw): a position loop of fixed stiffness and damping, both inside the force
 # clamp (a real servo's motor force is what is limited), the same for every design: the design
 # sets only the clamp. Critically damped with the finger's mass (kv = 2 sqrt(kp m)); explicit in
@@ -100,11 +109,14 @@ class Scene:
     part_body_id: int
     part_qpos_adr: int
     lift_qpos_adr: int
+    part_dof_adr: int
+    lift_dof_adr: int
     finger_qpos_adr: tuple[int, int]
     part_rest_z_m: float
     part_height_m: float
     part_half_length_m: float
     close_speed_m_s: float
+    approach_height_m: float
     # Mesh fingers (finger_geom_ids are their mesh pieces): designs set only body/joint/actuator
     # fields, and the finger bodies stay at the blank length the meshes were made for.
     mesh_fingers: bool = False
@@ -343,11 +355,14 @@ def build_scene(
         part_body_id=name(B, "part"),
         part_qpos_adr=int(model.jnt_qposadr[name(J, "part_free")]),
         lift_qpos_adr=int(model.jnt_qposadr[name(J, "lift")]),
+        part_dof_adr=int(model.jnt_dofadr[name(J, "part_free")]),
+        lift_dof_adr=int(model.jnt_dofadr[name(J, "lift")]),
         finger_qpos_adr=tuple(int(model.jnt_qposadr[j]) for j in joints),
         part_rest_z_m=0.0,
         part_height_m=float(verts[:, 2].max() - verts[:, 2].min()),
         part_half_length_m=float(np.abs(verts[:, 0]).max()),
         close_speed_m_s=task.sim.close_speed_mm_s * 1e-3,
+        approach_height_m=approach_height_m(task),
         mesh_fingers=finger_meshes is not None,
         finger_length_m=task.finger.length_mm * 1e-3 if finger_meshes is not None else 0.0,
     )

@@ -22,7 +22,7 @@ DEG = math.pi / 180
 
 @pytest.fixture(scope="module")
 def short_task():
-    sim = config.SimSpec(approach_s=0.004, close_s=0.2, lift_s=0.08, hold_s=0.02, lift_mm=6.0)
+    sim = config.SimSpec(close_s=0.2, lift_s=0.08, hold_s=0.02, lift_mm=6.0)
     return config.TaskSpec(sim=sim)
 
 
@@ -107,7 +107,8 @@ def _held(o):
     """Held = success or still settling: a 20 ms hold is too short to tell a slip from settling,
     so exact classes are not compared on the short schedule (the slow grid test compares
     aligned flags over a full schedule)."""
-    return np.isin(np.asarray(o.status), [grasp.Status.SUCCESS, grasp.Status.SLIPPED])
+    held = [grasp.Status.SUCCESS, grasp.Status.SLIPPED, grasp.Status.UNSETTLED]
+    return np.isin(np.asarray(o.status), held)
 
 
 # Well-posed designs (the boss seats on the groove walls, or the finger is flat); a 2-3 mm groove
@@ -196,9 +197,13 @@ def test_flat_worlds_equal_chunked_designs_x_perturbations(short_task, compiled)
         assert np.asarray(y).shape == np.asarray(x).shape
     oc, of = (grasp.classify(sc, short_task, s, params.stroke) for s in (chunked, flat))
     assert np.asarray(oc.status).shape == (5, 2)
-    # The layouts order the float operations differently: the same in-hand poses to 0.1 mm /
-    # 0.2 deg, not bit-equal states.
-    _assert_same_grasps(of, oc, xy_m=0.1e-3, theta=0.2 * DEG)
+    # The layouts order the float operations differently: the same in-hand poses, not bit-equal
+    # states. With creeping contacts (impratio 1) they agreed to 0.1 mm; with sticking
+    # (Coulomb) contacts a rounding difference can stop the part a little elsewhere while it is
+    # still settling at the end of this 20 ms hold: 0.11 mm at the centred grasp of the 4.5 mm
+    # groove (2-core AMD EPYC). Bounded at half the alignment tolerance, the scale at which two
+    # layouts would tell a different outcome.
+    _assert_same_grasps(of, oc, xy_m=0.25e-3, theta=0.2 * DEG)
 
 
 def _warp_ready() -> bool:

@@ -72,7 +72,10 @@ def test_centred_grasp_aligned_with_both_fingers_in_contact(sc, task):
     """Step the centred grasp in C MuJoCo and look at the contacts at the end of the hold."""
     m = scene.apply_design_c(sc, jax.tree_util.tree_map(lambda x: x[0], _params(task)))
     d = mujoco.MjData(m)
-    d.qpos[:] = np.asarray(grasp.initial_qpos(sc, np.zeros((1, 3), np.float32)))[0]
+    qpos, act, _ = grasp.start_state(
+        sc, jax.tree_util.tree_map(lambda x: x[0], _params(task)), np.zeros((1, 3))
+    )
+    d.qpos[:], d.act[:] = qpos[0], act[0]
     ctrl = grasp.control_schedule(task)
     for u in ctrl:
         d.ctrl[:] = u
@@ -125,7 +128,8 @@ def test_zero_force_does_not_hold_the_part(sc, task):
     # a task with finger.force_n = 0 is refused (test_config); a design may still reach 0 N
     zero = _params(task)._replace(force=np.zeros(1, np.float32))
     out, _ = _run(sc, task, zero, np.zeros((0, 3)))
-    assert int(out.status[0, 0]) in (grasp.Status.MISSED, grasp.Status.DROPPED)
+    # the jaws stay where they started, 1 mm clear of the part: never grasped, not "dropped"
+    assert int(out.status[0, 0]) == grasp.Status.NOT_LIFTED
     assert not bool(out.aligned[0, 0])
 
 

@@ -89,7 +89,7 @@ def test_mesh_scene_design_fields_touch_only_bodies_joints_and_actuators(task, i
     sc, _ = imprint_scene
     p = geometry.FingerParams.from_spec(task.finger)
     fields = scene.design_fields(sc, p)
-    assert set(fields) == {"body_pos", "jnt_range", "dof_damping", "actuator_forcerange"}
+    assert set(fields) == {"body_pos", "jnt_range", "actuator_forcerange"}
     with pytest.raises(ValueError, match="geom_size"):
         scene._field_index(sc, "geom_size")
     # another jaw, stroke and force, and a length the meshes were not made for
@@ -136,7 +136,10 @@ def test_centred_grasp_holds_the_part_in_its_seat(task, imprint_scene):
     sc, fingers = imprint_scene
     m = scene.apply_design_c(sc, geometry.FingerParams.from_spec(task.finger))
     d = mujoco.MjData(m)
-    d.qpos[:] = np.asarray(grasp.initial_qpos(sc, np.zeros((1, 3), np.float32)))[0]
+    qpos, act, _ = grasp.start_state(
+        sc, geometry.FingerParams.from_spec(task.finger), np.zeros((1, 3))
+    )
+    d.qpos[:], d.act[:] = qpos[0], act[0]
     for u in grasp.control_schedule(task):
         d.ctrl[:] = u
         mujoco.mj_step(m, d)
@@ -158,12 +161,16 @@ def test_centred_grasp_holds_the_part_in_its_seat(task, imprint_scene):
     assert abs(d.qpos[a] + grasp_x) < 0.1e-3 and abs(d.qpos[a + 1] + grasp_y) < 0.1e-3
     yaw = 2 * math.atan2(d.qpos[a + 6], d.qpos[a + 3])
     assert abs(yaw) < 0.5 * DEG
-    # The jaws stopped at the seat: with the clearance the part sinks that much deeper into each
-    # imprint, so the faces are jaw_distance - 2 clearance apart (less the contact penetration).
+    # The jaws stopped at the seat. The imprint is the part grown by the clearance c, so the
+    # faces are at most jaw_distance apart (touching at once) and at least jaw_distance - 2 c
+    # (sunk to the pocket's bottom on both sides), less the contact penetration; where in
+    # between is up to friction: a part that touches a pocket's curved wall a little off its
+    # axis sticks there (Coulomb friction), it does not creep to the bottom.
     opening = (task.finger.jawdist_mm + task.finger.stroke_mm) * 1e-3
     faces = opening - 2 * d.qpos[sc.finger_qpos_adr[0]]
-    seat = fingers[0].report["jaw_distance_m"] - 2 * task.finger.clearance_mm * 1e-3
-    assert -0.3e-3 < faces - seat < 0.05e-3
+    clearance = task.finger.clearance_mm * 1e-3
+    seat = fingers[0].report["jaw_distance_m"] - 2 * clearance
+    assert -0.3e-3 < faces - seat <= 2 * clearance
     out, _ = _run_c(sc, task, np.zeros((0, 3)))
     assert int(out.status[0, 0]) == grasp.Status.SUCCESS and bool(out.aligned[0, 0])
 
@@ -212,7 +219,7 @@ def test_mjx_matches_c_on_the_imprint_scene(task, part, imprint_scene):
     _, fingers = imprint_scene
     from mjxgrip import imprint
 
-    sim = config.SimSpec(approach_s=0.004, close_s=0.2, lift_s=0.08, hold_s=0.02, lift_mm=6.0)
+    sim = config.SimSpec(close_s=0.2, lift_s=0.08, hold_s=0.02, lift_mm=6.0)
     short = dataclasses.replace(task, sim=sim)
     meshes = tuple(imprint.simulation_geoms(f) for f in fingers)
     sc = scene.build_scene(short, part, finger_meshes=meshes)

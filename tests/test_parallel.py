@@ -295,7 +295,7 @@ def child_mjx_placement() -> dict:
 
     from mjxgrip import config, geometry, grasp, parallel, scene
 
-    sim = config.SimSpec(approach_s=0.004, close_s=0.2, lift_s=0.08, hold_s=0.02, lift_mm=6.0)
+    sim = config.SimSpec(close_s=0.2, lift_s=0.08, hold_s=0.02, lift_mm=6.0)
     task = config.TaskSpec(sim=sim)
     sc = scene.build_scene(task)
     mx = mjx.put_model(sc.model)

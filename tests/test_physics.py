@@ -169,27 +169,34 @@ def test_wedge_holds_above_its_minimum_force_and_not_below():
             assert out.status[0, 0] == grasp.Status.SUCCESS, factor
             assert np.abs(rel_hold - rel_lift).max() < 1e-4, (factor, rel_hold - rel_lift)
         else:
-            assert out.status[0, 0] in (grasp.Status.SLIPPED, grasp.Status.DROPPED), factor
+            assert out.status[0, 0] in (
+                grasp.Status.SLIPPED,
+                grasp.Status.DROPPED,
+                grasp.Status.NOT_LIFTED,
+            ), factor
 
 
 def _contact_frictions(task):
-    """Sliding friction of the finger<->part and part<->table contacts of a closed grasp."""
+    """Sliding friction of the finger<->part and part<->table contacts over a grasp's close."""
     sc = scene_lib.build_scene(task)
     m = sc.model
     d = mujoco.MjData(m)
-    d.qpos[:] = np.asarray(grasp.initial_qpos(sc, np.zeros((1, 3), np.float32)))[0]
+    qpos, act, _ = grasp.start_state(
+        sc, geometry.FingerParams.from_spec(task.finger), np.zeros((1, 3))
+    )
+    d.qpos[:], d.act[:] = qpos[0], act[0]
     ctrl = grasp.control_schedule(task)
     na, nc, _, _ = grasp.phase_steps(task)
-    for u in ctrl[: na + nc]:
-        d.ctrl[:] = u
-        mujoco.mj_step(m, d)
     fingers = set(sc.finger_geom_ids[0] + sc.finger_geom_ids[1])
     table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
     out = {"finger": set(), "table": set()}
-    for c in d.contact[: d.ncon]:
-        pair = {int(c.geom1), int(c.geom2)}
-        kind = "finger" if pair & fingers else "table" if table in pair else None
-        out[kind].add(round(float(c.friction[0]), 6))
+    for u in ctrl[: na + nc]:
+        d.ctrl[:] = u
+        mujoco.mj_step(m, d)
+        for c in d.contact[: d.ncon]:
+            pair = {int(c.geom1), int(c.geom2)}
+            kind = "finger" if pair & fingers else "table" if table in pair else None
+            out[kind].add(round(float(c.friction[0]), 6))
     return out
 
 
@@ -248,3 +255,74 @@ def test_outcomes_converged_in_time(reference_grid):
     task = config.load_task()
     aligned, _ = _grid_aligned(sim={"timestep_s": task.sim.timestep_s / 2})
     assert (aligned == reference_grid[0]).mean() >= 0.97
+
+
+# ---------------------------------------------------------------------------------------------
+# Outcome labels that say what happened (issue 59), on the same physics
+
+
+def _one(overrides, perts):
+    task = config.load_task(None, overrides)
+    sc, snaps, out = _rollouts(task, perts)
+    return task, sc, snaps, out
+
+
+def test_slip_along_the_fingers_is_a_slip():
+    """A 63 g lever at friction 0.3 needs F_min = 0.85 N (the V-groove's wedge): at 0.75 N it
+    slides down in the hand during the lift (z), which is not a success; at 2 N it is held."""
+    heavy = ["part.density_kg_m3=25000", "sim.friction_finger=0.3"]
+    task, sc, snaps, out = _one(heavy + ["finger.force_n=0.75"], np.zeros((1, 3)))
+    assert _wedge_minimum_n(task, sc) > 0.75
+    assert out.status[0, 0] in (grasp.Status.SLIPPED, grasp.Status.DROPPED)
+    a, h = sc.part_qpos_adr, sc.lift_qpos_adr
+    z_close = snaps.qpos_close[0, 0, a + 2] - snaps.qpos_close[0, 0, h]
+    z_hold = snaps.qpos_hold[0, 0, a + 2] - snaps.qpos_hold[0, 0, h]
+    assert z_close - z_hold > task.align.tol_z_mm * 1e-3  # it went down in the hand
+    _, _, _, out = _one(heavy + ["finger.force_n=2"], np.zeros((1, 3)))
+    assert out.status[0, 0] == grasp.Status.SUCCESS and abs(out.err_z[0, 0]) < 1e-4
+
+
+def test_held_parts_are_settled_over_the_hold_window():
+    """Every success of a grid is at rest in the hand over the hold window, with a margin of
+    more than 10x under each settled bound (the bounds flag a rattle, not creep)."""
+    task = config.apply_overrides(config.load_task(), {"perturb": GRID})
+    perts, _ = grasp.grid_perturbations(task.perturb)
+    _, snaps, out = _rollouts(task, np.concatenate([np.zeros((1, 3)), perts]))
+    ok = np.asarray(out.status[0]) == grasp.Status.SUCCESS
+    assert ok.mean() > 0.9
+    bound = np.array(
+        [grasp.SETTLED_SPEED_M_S, grasp.SETTLED_ANG_SPEED_RAD_S, grasp.SETTLED_JAW_TRAVEL_M]
+    )
+    assert np.all(np.asarray(snaps.hold_motion[0])[ok] < bound / 10)
+
+
+def test_a_grasp_still_moving_in_the_hand_is_unsettled_never_success():
+    """The settled test on the engines' hold-window record: each bound alone makes a lifted,
+    held, unslipped grasp UNSETTLED (and not aligned)."""
+    task = config.load_task()
+    sc, snaps, out = _rollouts(task, np.zeros((1, 3)))
+    assert out.status[0, 0] == grasp.Status.SUCCESS
+    params = _params(task)
+    for k, bound in enumerate(
+        (grasp.SETTLED_SPEED_M_S, grasp.SETTLED_ANG_SPEED_RAD_S, grasp.SETTLED_JAW_TRAVEL_M)
+    ):
+        motion = np.asarray(snaps.hold_motion).copy()
+        motion[..., k] = 2 * bound
+        moving = snaps._replace(hold_motion=motion)
+        o = grasp.classify_host(sc, task, moving, params.stroke, nominal=0)
+        assert o.status[0, 0] == grasp.Status.UNSETTLED and not o.aligned[0, 0], k
+
+
+def test_never_grasped_is_told_apart_from_dropped():
+    """Too small a force (below the wedge minimum): the jaws close on the part but it never
+    leaves the table (NOT_LIFTED); open jaws narrower than the displaced part: a finger would
+    land on it (APPROACH_COLLISION), found before any contact."""
+    task, sc, _, out = _one(["finger.force_n=0.06"], np.zeros((1, 3)))
+    assert 0.06 < _wedge_minimum_n(task, sc)
+    assert out.status[0, 0] == grasp.Status.NOT_LIFTED
+    # jaws open to 40 mm around a 37 mm lever: a 3 mm shift along the closing axis collides
+    _, sc, snaps, out = _one(["finger.stroke_mm=40"], [(0, 0, 0), (3e-3, 0, 0)])
+    assert out.status[0, 0] == grasp.Status.SUCCESS
+    assert out.status[0, 1] == grasp.Status.APPROACH_COLLISION
+    x = np.concatenate([np.asarray(h.vertices)[:, 0] for h in sc.part.hulls])
+    assert snaps.jaw_clearance[0, 1] == pytest.approx(20e-3 - np.abs(x + 3e-3).max(), abs=1e-6)
