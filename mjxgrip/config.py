@@ -63,6 +63,16 @@ class ConfigError(ValueError):
     """A config file, override or spec value is invalid; the message names the field."""
 
 
+# Seeds are PRNG seeds of `jax.random.key` (and NumPy): non-negative 32-bit integers.
+MAX_SEED = 2**32 - 1
+# Size limits, checked before any work: the perturbation grid (nx * ny * nt grasps, about 1 kB
+# of host and device buffers per grasp through the rollouts) and the rollouts of one CMA-ES
+# generation (population x (grid + align.num_compensation_grasps)). The default task has 495
+# grid grasps and 32 x 1024 rollouts per generation; a 1001^3 grid would need terabytes.
+MAX_GRID_GRASPS = 1_000_000
+MAX_GENERATION_ROLLOUTS = 1 << 26
+
+
 def _check_range(section: str, name: str, value: float, lo: float, hi: float) -> None:
     if not (isinstance(value, int | float) and math.isfinite(value) and lo <= value <= hi):
         raise ConfigError(f"{section}.{name} = {value!r} is out of range: allowed [{lo}, {hi}]")
@@ -238,6 +248,14 @@ class PerturbSpec:
         _check_range("perturb", "sigma_y_mm", self.sigma_y_mm, 0.0, 50.0)
         _check_range("perturb", "sigma_theta_deg", self.sigma_theta_deg, 0.0, 90.0)
         _check_range("perturb", "num_samples", self.num_samples, 1, 10_000_000)
+        _check_range("perturb", "seed", self.seed, 0, MAX_SEED)
+        num = self.x_mm[2] * self.y_mm[2] * self.theta_deg[2]
+        if num > MAX_GRID_GRASPS:
+            raise ConfigError(
+                f"perturb.x_mm, y_mm, theta_deg: the grid has {self.x_mm[2]} x {self.y_mm[2]} x "
+                f"{self.theta_deg[2]} = {num} grasps, more than the limit of {MAX_GRID_GRASPS}: "
+                "use fewer steps"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -561,6 +579,24 @@ class TaskSpec:
     optimize: OptimizeSpec = OptimizeSpec()
     parallel: ParallelSpec = ParallelSpec()
 
+    def __post_init__(self):
+        # cross-section checks (and the vision seed: VisionSpec is owned by mjxgrip.vision)
+        _check_range("vision", "seed", self.vision.seed, 0, MAX_SEED)
+        p = self.perturb
+        grid = p.x_mm[2] * p.y_mm[2] * p.theta_deg[2]
+        per_design = grid + self.align.num_compensation_grasps
+        pop = self.optimize.population
+        if pop == 0:  # CMA-ES default for the optimized finger parameters + the rotation step
+            pop = 4 + int(3 * math.log(len(self.optimize.finger_params) + 1))
+        if pop * per_design > MAX_GENERATION_ROLLOUTS:
+            raise ConfigError(
+                f"optimize.population x (perturb grid + align.num_compensation_grasps) = {pop} x "
+                f"({grid} + {self.align.num_compensation_grasps}) = {pop * per_design} rollouts "
+                f"per generation, more than the limit of {MAX_GENERATION_ROLLOUTS}: lower "
+                "optimize.population, align.num_compensation_grasps or the steps of perturb.x_mm, "
+                "y_mm, theta_deg"
+            )
+
 
 # ---------------------------------------------------------------------------------------------
 # Loading
@@ -668,9 +704,21 @@ def builtin_config(name: str) -> Path:
 
 def _read_overrides(task: TaskSpec, p: Path) -> TaskSpec:
     try:
-        data = tomllib.loads(p.read_text())
+        raw = p.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"config file {str(p)!r} cannot be read: {e.strerror or e}") from e
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw[: e.start].count(b"\n") + 1
+        raise ConfigError(
+            f"config file {str(p)!r} is not UTF-8 text: byte 0x{raw[e.start]:02x} at line {line} "
+            f"(offset {e.start}) is {e.reason}; TOML files must be UTF-8"
+        ) from None
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{p}: invalid TOML: {e}") from e
+        raise ConfigError(f"config file {str(p)!r}: invalid TOML: {e}") from None
     return apply_overrides(task, data)
 
 

@@ -107,3 +107,49 @@ def test_cli_align_smoke_writes_outputs(tmp_path):
     for f in ("outcome_map.png", "outcomes.csv", "finger.stl"):
         assert (out / f).stat().st_size > 0
     assert len((out / "outcomes.csv").read_text().splitlines()) == 28
+
+
+@pytest.mark.parametrize(
+    "data,match",
+    [
+        (b"[finger]\nforce_n = 12 # \xe9t\xe9\n", r"not UTF-8 text: byte 0xe9 at line 2"),
+        (b"\xff\xfe[\x00f\x00", r"not UTF-8 text: byte 0xff at line 1"),
+        (b"[finger]\nforce_n = = 3\n", r"invalid TOML"),
+    ],
+)
+def test_undecodable_config_names_the_file_and_the_problem(tmp_path, capsys, data, match):
+    f = tmp_path / "latin1.toml"
+    f.write_bytes(data)
+    with pytest.raises(config.ConfigError, match=match) as e:
+        config.load_task(f)
+    assert str(f) in str(e.value)
+    assert cli.main(["align", str(f), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert str(f) in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("key", ["perturb.seed", "vision.seed", "optimize.seed"])
+@pytest.mark.parametrize("value", [-1, 2**32, 2**70])
+def test_seeds_are_range_checked(key, value):
+    with pytest.raises(
+        config.ConfigError, match=rf"{key} = {value} is out of range: allowed \[0, "
+    ):
+        config.load_task(None, [f"{key}={value}"])
+    assert getattr(config.load_task(None, [f"{key}={2**32 - 1}"]), key.split(".")[0]).seed > 0
+
+
+def test_grid_and_generation_sizes_are_limited():
+    with pytest.raises(config.ConfigError, match=r"perturb.x_mm, y_mm, theta_deg: .*1001 x 1001"):
+        config.load_task(None, ["perturb.x_mm=[-1, 1, 1001]", "perturb.y_mm=[-1, 1, 1001]"])
+    # within the grid limit, but too many rollouts per generation: the message names the keys
+    with pytest.raises(config.ConfigError, match=r"optimize.population x .* = 100000 x"):
+        config.load_task(None, ["optimize.population=100000"])
+    # the auto population (0; 9 for 6 dimensions, as mjxgrip.optimize picks it) is counted too
+    from mjxgrip import optimize
+
+    assert optimize.population_size(config.OptimizeSpec(population=0), 6) == 9
+    with pytest.raises(config.ConfigError, match=r"= 9 x \(495 \+ 10000000\)"):
+        config.load_task(None, ["optimize.population=0", "align.num_compensation_grasps=10000000"])
+    t = config.load_task(None, ["perturb.theta_deg=[-15, 15, 201]", "optimize.population=64"])
+    assert t.perturb.theta_deg[2] == 201
