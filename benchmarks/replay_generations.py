@@ -35,7 +35,7 @@ def load_history(run_dir: Path, meta: dict) -> dict[str, np.ndarray]:
     leading generation axis), and its per-generation seconds from optimization.json.
 
     Raises:
-      ValueError: the run is not of the task given (`meta`, `optimize._run_meta`'s).
+      ValueError: the run is not of the task given (`meta`, `optimize.run_meta`'s).
     """
     if diff := optimize.checkpoint_differences(run_dir / "checkpoint.npz", meta):
         raise ValueError(f"{run_dir} is a run of another task (differs in {diff}): see --preset")
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     spec = task.optimize
     x0 = workflow.design_to_unit(api.initial_design(task), task)
     names = [n for n, _, _ in workflow._space(task)]
-    meta = optimize._run_meta(task, x0, names)  # as run_workflow checks a resumed run
+    meta = optimize.run_meta(task, x0, names)  # as run_workflow checks a resumed run
     hists = {p.name: load_history(p, meta) for p in args.runs}
     # the first run's vision state (its runtime model is a measurement, part of the fitness);
     # runs that loaded it from one cache folder share it

@@ -7,29 +7,78 @@ Public API (re-exports only):
 Modules: config, geometry, scene, grasp, vision, optimize, api, workflow, imprint, parallel, cli.
 """
 
-from mjxgrip.api import (
-    Design,
-    Metrics,
-    VisionParams,
-    check_design,
-    evaluate_batch,
-    initial_design,
-    task_context,
+import importlib
+
+# Lazy re-exports (PEP 562): `import mjxgrip` (and so `mjxgrip --help`) imports no JAX or
+# MuJoCo; the first access of a name imports its module.
+_EXPORTS = {
+    **dict.fromkeys(
+        (
+            "Design",
+            "Metrics",
+            "VisionParams",
+            "check_design",
+            "evaluate_batch",
+            "initial_design",
+            "task_context",
+        ),
+        "mjxgrip.api",
+    ),
+    **dict.fromkeys(
+        (
+            "AlignSpec",
+            "ConfigError",
+            "EngineSpec",
+            "FingerSpec",
+            "InputError",
+            "OptimizeSpec",
+            "PartSpec",
+            "PerturbSpec",
+            "SimSpec",
+            "TaskSpec",
+            "VisionSpec",
+            "load_task",
+        ),
+        "mjxgrip.config",
+    ),
+    **dict.fromkeys(("PARAM_BOUNDS", "FingerParams"), "mjxgrip.geometry"),
+}
+
+
+# submodules reachable as attributes (`import mjxgrip; mjxgrip.api`), as when this file
+# imported them eagerly
+_SUBMODULES = (
+    "api",
+    "cache",
+    "cli",
+    "config",
+    "files",
+    "geometry",
+    "grasp",
+    "imprint",
+    "kernels",
+    "optimize",
+    "parallel",
+    "scene",
+    "vision",
+    "workflow",
 )
-from mjxgrip.config import (
-    AlignSpec,
-    ConfigError,
-    EngineSpec,
-    FingerSpec,
-    OptimizeSpec,
-    PartSpec,
-    PerturbSpec,
-    SimSpec,
-    TaskSpec,
-    VisionSpec,
-    load_task,
-)
-from mjxgrip.geometry import PARAM_BOUNDS, FingerParams
+
+
+def __getattr__(name: str):
+    if name in _SUBMODULES:
+        return importlib.import_module(f"mjxgrip.{name}")
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'mjxgrip' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # later accesses skip this function
+    return value
+
+
+def __dir__():
+    return sorted([*globals(), *_EXPORTS, *_SUBMODULES])
+
 
 __version__ = "0.1.0"
 
@@ -40,6 +89,7 @@ __all__ = [
     "EngineSpec",
     "FingerParams",
     "FingerSpec",
+    "InputError",
     "Metrics",
     "OptimizeSpec",
     "PARAM_BOUNDS",

@@ -321,8 +321,25 @@ def _in_thread(fn: Callable[..., Any], *args: Any, name: str) -> Future:
     return future
 
 
+def check_perturb_mode(task: TaskSpec, where: str = "evaluate_batch") -> None:
+    """Refuse `perturb.mode = "uniform"`: `mjxgrip align`, `mjxgrip run` and `evaluate_batch`
+    roll out the regular grid (perturb.x_mm, y_mm, theta_deg) only, and would otherwise ignore
+    the mode while reporting it (`grasp.sample_perturbations` draws the uniform samples for a
+    caller's own rollouts).
+
+    Raises:
+      ConfigError naming perturb.mode and `where`.
+    """
+    if task.perturb.mode != "grid":
+        raise ConfigError(
+            f"perturb.mode = {task.perturb.mode!r} is not supported by {where}, which rolls out "
+            "the grid perturb.x_mm, y_mm, theta_deg: set perturb.mode = 'grid'"
+        )
+
+
 @functools.lru_cache(maxsize=8)
 def _task_context(task: TaskSpec) -> TaskContext:
+    check_perturb_mode(task)
     grasp.check_grid_centred(task.perturb)
     engine, impl = resolve_engine(task), resolve_impl(task)
     # The vision state does not depend on the scene: it is computed in a thread while the scene
@@ -699,9 +716,11 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
     """
     from tqdm.auto import tqdm
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    from mjxgrip.files import check_writable_dir
+
+    check_perturb_mode(task, "mjxgrip align")
     grasp.check_grid_centred(task.perturb)
+    out = check_writable_dir(out_dir, "the output folder (--out)")
     params = geometry.FingerParams.from_spec(task.finger)
     imprint = task.finger.kind == "imprint"
     # an imprint finger has no cut-out parameters; its blank, jaw and force bounds still apply

@@ -122,6 +122,49 @@ def vision_key(vtask: Any) -> tuple[str, dict[str, Any]]:
     return digest, meta
 
 
+def load_npz(path: str | Path, what: str, names: tuple[str, ...] | None = None) -> dict:
+    """The arrays of an .npz file (all, or `names`), read eagerly with `allow_pickle=False`.
+
+    Raises:
+      InputError naming `what` (e.g. "checkpoint") and the file, and saying what is wrong:
+      unreadable, not an .npz archive (a foreign file), truncated or corrupted, or an entry of
+      `names` missing.
+    """
+    import zipfile
+    import zlib
+
+    from mjxgrip.config import InputError
+
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+    except OSError as e:
+        raise InputError(f"{what} {path} cannot be read: {e.strerror or e}") from None
+    if magic.startswith(b"\x93NUM"):
+        raise InputError(f"{what} {path} is a single NumPy array (.npy), not an .npz archive")
+    if magic != b"PK\x03\x04":
+        problem = "it is empty" if not magic else "it does not start with a zip header"
+        raise InputError(
+            f"{what} {path} is not an .npz archive ({problem}): a foreign or corrupted file"
+        )
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [n for n in names or () if n not in z.files]
+            if missing:
+                raise InputError(
+                    f"{what} {path} has no {missing[0]!r} entry (it holds {sorted(z.files)}): "
+                    "not a file mjxgrip wrote"
+                )
+            return {k: z[k] for k in (names or z.files)}
+    except InputError:
+        raise
+    except (zipfile.BadZipFile, EOFError, zlib.error, OSError, ValueError, KeyError) as e:
+        raise InputError(
+            f"{what} {path} is truncated or corrupted ({type(e).__name__}: {e})"
+        ) from None
+
+
 def _entry(folder: Path, digest: str) -> Path:
     return folder / f"vision-{digest[:24]}.npz"
 
@@ -129,17 +172,27 @@ def _entry(folder: Path, digest: str) -> Path:
 def _read(path: Path, expect: dict[str, Any]) -> tuple[Any, Any, dict[str, Any]]:
     """(VisionTable, RuntimeModel, stored header) of an entry whose key holds `expect`."""
     from mjxgrip import vision
+    from mjxgrip.config import InputError
 
     names, static = _table_fields()
-    with np.load(path, allow_pickle=False) as z:
+    z = load_npz(path, "vision state", ("meta", *names))
+    try:
         stored = json.loads(str(z["meta"]))
         key = stored["key"]
-        if any(key.get(k) != v for k, v in expect.items()):
-            raise ValueError("its key differs from this task's")
-        # transfers: `jnp.asarray` of a NumPy array compiles a program per shape (on a GPU)
-        arrays = {k: jax.device_put(z[k]) for k in names}
-    table = vision.VisionTable(**arrays, **{k: stored["table"][k] for k in static})
-    return table, vision.runtime_model_from_dict(stored["runtime_model"]), stored
+    except (ValueError, KeyError, TypeError) as e:
+        raise InputError(f"vision state {path} has an unreadable header ({e})") from None
+    if any(key.get(k) != v for k, v in expect.items()):
+        diff = sorted(k for k, v in expect.items() if key.get(k) != v)
+        raise InputError(f"vision state {path} was computed for another task (differs in {diff})")
+    # transfers: `jnp.asarray` of a NumPy array compiles a program per shape (on a GPU)
+    arrays = {k: jax.device_put(z[k]) for k in names}
+    try:
+        table = vision.VisionTable(**arrays, **{k: stored["table"][k] for k in static})
+        model = vision.runtime_model_from_dict(stored["runtime_model"])
+        str(stored["written"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise InputError(f"vision state {path} has a corrupted header ({e!r})") from None
+    return table, model, stored
 
 
 def _load(path: Path, expect: dict[str, Any], source: str) -> tuple[Any, Any, dict] | None:
@@ -306,6 +359,31 @@ def save_run_state(path: str | Path, vtask: Any, table: Any, model: Any) -> None
     _write(Path(path), {**vision_key(vtask)[1], **_run_key(vtask)}, table, model)
 
 
-def load_run_state(path: str | Path, vtask: Any) -> tuple[Any, Any, dict[str, Any]] | None:
-    """A run folder's copy for this vision task, or None (missing, or another task's: warned)."""
-    return _load(Path(path), _run_key(vtask), "run folder")
+def load_run_state(
+    path: str | Path, vtask: Any, *, strict: bool = False
+) -> tuple[Any, Any, dict[str, Any]] | None:
+    """A run folder's copy for this vision task, or None (missing, or unusable: warned).
+
+    Args:
+      strict: an unusable copy (corrupted, truncated, foreign, another task's) raises
+        InputError instead: `--resume`, which must not replace the run's own measurement.
+    """
+    path = Path(path)
+    if not strict:
+        return _load(path, _run_key(vtask), "run folder")
+    if not path.exists():
+        return None
+    from mjxgrip.config import InputError
+
+    try:
+        table, model, stored = _read(path, _run_key(vtask))
+    except InputError as e:
+        raise InputError(
+            f"{e}; remove it to resume with a newly computed vision state (the result may then "
+            "differ from the uninterrupted run's)"
+        ) from None
+    return (
+        table,
+        model,
+        {"source": "run folder", "path": str(path), "written": str(stored["written"])},
+    )

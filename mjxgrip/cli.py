@@ -5,28 +5,64 @@
   mjxgrip vision    [CONFIG] [--set k=v ...] [--out DIR]              vision error vs quantization
   mjxgrip locate    IMAGE [CONFIG] [--set k=v ...] [--out DIR]        pose of the part in a photo
   mjxgrip calibrate IMAGES... --board COLSxROWS --square-mm S [--out FILE]
+  mjxgrip config    [CONFIG] [--set k=v ...]                        the resolved task as TOML
 
 CONFIG is a TOML file of overrides (or a built-in preset name: default, smoke, quick, cluster);
-`--set section.key=value` overrides on top. Unknown keys are rejected.
+`--set section.key=value` overrides on top. Unknown keys are rejected. `mjxgrip config` lists
+every key with its unit, allowed range and meaning.
+
+Bad input (a config, a file, an option) is reported in one line; an unexpected error too,
+with its traceback under -v/--verbose.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
+import os
+import signal
 import sys
+import threading
+import time
+import traceback
 from pathlib import Path
+from typing import Any
 
-from mjxgrip.config import ConfigError, load_task
+# Only the standard library and mjxgrip's light modules here (config, files): `mjxgrip --help`
+# and `--version` must not import JAX or MuJoCo; each command imports what it runs.
+from mjxgrip import __version__
+from mjxgrip.config import ConfigError, InputError, load_task
+from mjxgrip.files import check_writable_dir, check_writable_file
+
+# exit status of a run stopped by Ctrl-C (128 + SIGINT), as shells report it
+EXIT_INTERRUPTED = 130
+# after Ctrl-C, the console script ends the process if the command has not stopped by then
+INTERRUPT_GRACE_S = 2.0
 
 
 def _task(args):
     return load_task(args.config, args.set or ())
 
 
-def _add_common(p: argparse.ArgumentParser, out_default: str) -> None:
+def _add_verbose(p: argparse.ArgumentParser, default: Any) -> None:
+    p.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        default=default,
+        help="show the traceback of an unexpected error",
+    )
+
+
+def _add_config(p: argparse.ArgumentParser) -> None:
     p.add_argument("config", nargs="?", default=None, help="TOML overrides or a preset name")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override")
+    _add_verbose(p, argparse.SUPPRESS)
+
+
+def _add_common(p: argparse.ArgumentParser, out_default: str) -> None:
+    _add_config(p)
     p.add_argument("--out", default=out_default, help=f"output folder (default {out_default})")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -42,6 +78,7 @@ def cmd_align(args) -> int:
     from mjxgrip.api import align_report
 
     task = _task(args)
+    check_writable_dir(args.out, "--out")
     m = align_report(task, Path(args.out), progress=not args.quiet)
     _print_summary(
         f"alignment capability -> {args.out}",
@@ -62,7 +99,9 @@ def cmd_align(args) -> int:
 def cmd_vision(args) -> int:
     from mjxgrip.vision import vision_report
 
-    vision_report(_task(args), Path(args.out), progress=not args.quiet)
+    task = _task(args)
+    check_writable_dir(args.out, "--out")
+    vision_report(task, Path(args.out), progress=not args.quiet)
     print(f"vision report -> {args.out}")
     return 0
 
@@ -70,7 +109,11 @@ def cmd_vision(args) -> int:
 def cmd_locate(args) -> int:
     from mjxgrip.vision import locate_report
 
-    res = locate_report(args.image, _task(args), Path(args.out))
+    task = _task(args)
+    if not Path(args.image).is_file():
+        raise InputError(f"image {args.image!r} not found")
+    check_writable_dir(args.out, "--out")
+    res = locate_report(args.image, task, Path(args.out))
     print(json.dumps(res, indent=2, default=str))
     return 0
 
@@ -84,6 +127,7 @@ def cmd_calibrate(args) -> int:
         raise ConfigError(
             f"--board {args.board!r} must look like COLSxROWS (inner corners)"
         ) from None
+    check_writable_file(args.out, "--out")
     res = calibrate_cli(
         args.images, board_cols=cols, board_rows=rows, square_mm=args.square_mm, out_path=args.out
     )
@@ -97,6 +141,8 @@ def cmd_run(args) -> int:
     from mjxgrip.workflow import run
 
     task = _task(args)
+    # a resumed run's folder must exist (and hold its checkpoint: `run` checks before it writes)
+    check_writable_dir(args.out, "--out", create=not args.resume)
     # a repeated run loads its compiled XLA programs (before the first compile of the process)
     enable_compilation_cache()
     initialize_distributed(task.parallel)  # several processes (SLURM, Open MPI); else a no-op
@@ -111,10 +157,19 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_config(args) -> int:
+    from mjxgrip.configdoc import task_to_toml
+
+    sys.stdout.write(task_to_toml(_task(args)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mjxgrip", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    p.add_argument("--version", action="version", version=f"mjxgrip {__version__}")
+    _add_verbose(p, False)
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="evaluate, decide 'can compensate?', optimize, report")
     _add_common(r, "mjxgrip_run")
@@ -135,18 +190,140 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--board", required=True, help="inner corners, COLSxROWS, e.g. 9x6")
     c.add_argument("--square-mm", type=float, required=True)
     c.add_argument("--out", default="camera.toml", help="TOML file for the [vision] keys")
+    _add_verbose(c, argparse.SUPPRESS)
     c.set_defaults(fn=cmd_calibrate)
+    cfg = sub.add_parser(
+        "config", help="print the resolved task as TOML: every key with unit, range and meaning"
+    )
+    _add_config(cfg)
+    cfg.set_defaults(fn=cmd_config)
     return p
 
 
-def main(argv=None) -> int:
+def interrupted_message(command: str, args: argparse.Namespace) -> str:
+    """The one line printed when Ctrl-C stops a command."""
+    msg = f"mjxgrip {command}: interrupted (Ctrl-C)"
+    if command == "run":
+        out = getattr(args, "out", "mjxgrip_run")
+        ckpt = Path(out) / "checkpoint.npz"
+        if ckpt.is_file():
+            msg += (
+                f"; {ckpt} holds the last finished generation: continue with "
+                f"`mjxgrip run ... --out {out} --resume` (same config)"
+            )
+        else:
+            msg += "; no generation had finished, so there is no checkpoint to resume from"
+    return msg
+
+
+class _SigintWatch:
+    """Ctrl-C (SIGINT) seen during a command: the handler raises KeyboardInterrupt as Python's
+    own does, and records it. The record matters because the interrupt is not always a
+    KeyboardInterrupt when it reaches `main`: raised inside a JAX host callback (the C MuJoCo
+    rollouts run in one), JAX logs it and re-raises it as its own runtime error.
+
+    With `exit_after_s`, a watchdog thread learns of the signal when it arrives (through
+    `signal.set_wakeup_fd`, written by the C-level handler even while the main thread sits in
+    native code: a C MuJoCo batch, an XLA call) and ends the process that many seconds later
+    if the command has not stopped by then.
+    """
+
+    def __init__(self, exit_after_s: float | None = None, message=None):
+        self.seen = False
+        self._previous = None
+        self._exit_after_s, self._message = exit_after_s, message
+        self._wakeup = None
+
+    def _handler(self, signum, frame):
+        self.seen = True
+        # JAX logs an exception raised in a host callback, traceback included
+        logging.getLogger("jax._src.callback").setLevel(logging.CRITICAL)
+        raise KeyboardInterrupt
+
+    def _watchdog(self, sock) -> None:
+        try:
+            if not sock.recv(1):  # shut down: the command ended
+                return
+        except OSError:
+            return
+        time.sleep(self._exit_after_s)
+        print(self._message(), file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(EXIT_INTERRUPTED)
+
+    def __enter__(self):
+        if threading.current_thread() is not threading.main_thread():
+            return self
+        self._previous = signal.signal(signal.SIGINT, self._handler)
+        if self._exit_after_s is not None:
+            import socket
+
+            ours, theirs = socket.socketpair()
+            ours.setblocking(False)
+            self._wakeup = (ours, theirs, signal.set_wakeup_fd(ours.fileno()))
+            threading.Thread(target=self._watchdog, args=(theirs,), daemon=True).start()
+        return self
+
+    def __exit__(self, *exc):
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+        if self._wakeup is not None:
+            ours, theirs, previous_fd = self._wakeup
+            signal.set_wakeup_fd(previous_fd)
+            if not self.seen:
+                theirs.shutdown(2)
+                ours.close()
+        return False
+
+
+def _one_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0] if text else ''}".rstrip(": ")
+
+
+def main(argv=None, *, exit_after_interrupt_s: float | None = None) -> int:
+    """The `mjxgrip` command; returns the exit status (2: bad input or an unexpected error,
+    130: stopped by Ctrl-C).
+
+    Args:
+      argv: the arguments (default `sys.argv[1:]`).
+      exit_after_interrupt_s: after Ctrl-C, end the process (`os._exit`) if the command has
+        not stopped within this many seconds (the console script: 2 s); None = wait for it.
+    """
     args = build_parser().parse_args(argv)
+    watch = _SigintWatch(exit_after_interrupt_s, lambda: interrupted_message(args.command, args))
     try:
-        return args.fn(args)
-    except (ConfigError, FileNotFoundError, ValueError) as e:
+        with watch:
+            return args.fn(args)
+    except KeyboardInterrupt:
+        print(interrupted_message(args.command, args), file=sys.stderr, flush=True)
+        return EXIT_INTERRUPTED
+    except (InputError, FileNotFoundError) as e:
         print(f"mjxgrip {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # noqa: BLE001 - an unexpected error: a bug, or input not checked
+        if watch.seen:  # the interrupt, wrapped on its way (see _SigintWatch)
+            print(interrupted_message(args.command, args), file=sys.stderr, flush=True)
+            return EXIT_INTERRUPTED
+        if args.verbose:
+            traceback.print_exc()
+        hint = "" if args.verbose else " (rerun with -v for the traceback)"
+        print(f"mjxgrip {args.command}: unexpected error: {_one_line(e)}{hint}", file=sys.stderr)
         return 2
 
 
+def entry() -> None:
+    """The console script: `main()`, then exit. After Ctrl-C the process exits at once
+    (`os._exit`), not after the worker threads (an XLA compile, a figure, a C MuJoCo batch) have
+    finished their work: every file a run writes is written atomically (a temp file renamed),
+    so the last checkpoint is whole."""
+    code = main(exit_after_interrupt_s=INTERRUPT_GRACE_S)
+    if code == EXIT_INTERRUPTED and threading.active_count() > 1:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -22,6 +22,7 @@ from typing import Any
 
 __all__ = [
     "ConfigError",
+    "InputError",
     "PartSpec",
     "FingerSpec",
     "SimSpec",
@@ -59,7 +60,12 @@ FINGER_FIELDS = (
 )
 
 
-class ConfigError(ValueError):
+class InputError(ValueError):
+    """Bad input from the user (a config, a file, a command-line option): the message names it
+    and says what is wrong. The command line prints it as one line, without a traceback."""
+
+
+class ConfigError(InputError):
     """A config file, override or spec value is invalid; the message names the field."""
 
 
@@ -232,7 +238,7 @@ class PerturbSpec:
     sigma_y_mm: float = 3.0
     sigma_theta_deg: float = 8.0
     num_samples: int = 512
-    seed: int = 0
+    seed: int = 0  # PRNG seed of the uniform draws
 
     def __post_init__(self):
         _check_choice("perturb", "mode", self.mode, ("grid", "uniform"))
@@ -460,7 +466,7 @@ class OptimizeSpec:
 
     num_generations: int = 30
     population: int = 32
-    seed: int = 0
+    seed: int = 0  # PRNG seed of the CMA-ES samples and the vision-error draws
     sigma_init: float = 0.25  # initial CMA-ES step size, in normalized [0, 1] units
     bounds: str = "transform"
     runtime_ref_s: float = 0.1  # vision runtime that counts as 1.0 in the joint objective

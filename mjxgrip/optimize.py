@@ -67,7 +67,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxgrip.config import ConfigError, OptimizeSpec, TaskSpec, task_to_dict
+from mjxgrip.config import ConfigError, InputError, OptimizeSpec, TaskSpec, task_to_dict
 from mjxgrip.parallel import host_jit, host_keys
 
 log = logging.getLogger("mjxgrip")
@@ -91,6 +91,9 @@ __all__ = [
     "joint_objective",
     "pareto_front",
     "save_checkpoint",
+    "check_resumable",
+    "run_meta",
+    "CHECKPOINT_FILE",
     "load_checkpoint",
     "run_workflow",
 ]
@@ -113,6 +116,8 @@ _STOP = _UB + 2.0 * _AU + (_UB - _LB) / 2.0  # 1.6 = _START + _PERIOD
 _STD_MIN = 1e-10
 
 _CHECKPOINT_FORMAT = 1
+# the checkpoint's name in a run folder (`run_workflow`)
+CHECKPOINT_FILE = "checkpoint.npz"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -626,14 +631,24 @@ def save_checkpoint(
 
 
 def _read_checkpoint(path: Path, *, arrays: bool = True) -> tuple[dict[str, Any], dict]:
+    """(header, arrays) of a checkpoint; InputError naming the file and the problem (unreadable,
+    foreign, truncated or corrupted, another format)."""
+    from mjxgrip.cache import load_npz
+
+    out = load_npz(path, "checkpoint", None if arrays else ("header",))
     try:
-        with np.load(path, allow_pickle=False) as data:
-            header = json.loads(str(data["header"]))
-            out = {k: data[k] for k in data.files if k != "header"} if arrays else {}
-    except (OSError, ValueError, KeyError) as e:
-        raise ValueError(f"checkpoint {path} is unreadable: {e}") from e
-    if header.get("format") != _CHECKPOINT_FORMAT:
-        raise ValueError(f"checkpoint {path} has format {header.get('format')!r}, expected 1")
+        header = json.loads(str(out.pop("header")))
+    except (KeyError, ValueError) as e:
+        raise InputError(f"checkpoint {path} has an unreadable header ({e})") from None
+    if not isinstance(header, dict) or header.get("format") != _CHECKPOINT_FORMAT:
+        fmt = header.get("format") if isinstance(header, dict) else None
+        raise InputError(
+            f"checkpoint {path} has format {fmt!r}, expected {_CHECKPOINT_FORMAT}: not a "
+            "checkpoint of this mjxgrip version"
+        )
+    for name, kind in (("state_names", list), ("history_names", list), ("num_records", int)):
+        if not isinstance(header.get(name), kind):
+            raise InputError(f"checkpoint {path} has a corrupted header (its {name!r})")
     return header, out
 
 
@@ -654,7 +669,8 @@ def load_checkpoint(
       list of records of NumPy arrays, and the stored meta dict.
 
     Raises:
-      ValueError: unreadable file, other format, or arrays that do not match the templates.
+      InputError (a ValueError): unreadable, foreign or corrupted file, other format, or
+        arrays that do not match the templates.
     """
     path = Path(path)
     header, arrays = _read_checkpoint(path)
@@ -668,17 +684,17 @@ def load_checkpoint(
             strict=True,
         )
         if list(t_names) != list(names):
-            raise ValueError(
+            raise InputError(
                 f"checkpoint {path}: {prefix} fields {names} != expected {list(t_names)}"
             )
         out = []
         for i, (name, t) in enumerate(zip(t_names, t_leaves, strict=True)):
             if f"{prefix}_{i:03d}" not in arrays:
-                raise ValueError(f"checkpoint {path}: {prefix}{name} is missing")
+                raise InputError(f"checkpoint {path}: {prefix}{name} is missing")
             v = arrays[f"{prefix}_{i:03d}"]
             want = (*lead, *np.shape(t))
             if v.shape != want or v.dtype != np.dtype(t.dtype):
-                raise ValueError(
+                raise InputError(
                     f"checkpoint {path}: {prefix}{name} is {v.dtype}{list(v.shape)}, expected "
                     f"{np.dtype(t.dtype)}{list(want)}"
                 )
@@ -691,10 +707,10 @@ def load_checkpoint(
     n = header["num_records"]
     if n:
         if record_template is None:
-            raise ValueError(f"checkpoint {path} holds history: pass record_template")
+            raise InputError(f"checkpoint {path} holds history: pass record_template")
         stacked = rebuild(record_template, "history", header["history_names"], (n,))
         history = [jax.tree.map(lambda x, i=i: x[i], stacked) for i in range(n)]
-    return state, history, header["meta"]
+    return state, history, header.get("meta", {})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -764,7 +780,9 @@ def _aux_dict(aux) -> dict[str, np.ndarray]:
     return {_path_name(p): np.asarray(v) for p, v in flat}
 
 
-def _run_meta(task: TaskSpec, x0: np.ndarray, param_names) -> dict[str, Any]:
+def run_meta(task: TaskSpec, x0: np.ndarray, param_names) -> dict[str, Any]:
+    """What identifies a run in its checkpoint (`check_resumable`): the resolved task less the
+    generation budget, the initial design `x0` (unit space) and the parameter names."""
     config = task_to_dict(task)
     # A run may be extended: the generation budget is not part of the run's identity.
     config["optimize"] = {k: v for k, v in config["optimize"].items() if k != "num_generations"}
@@ -782,10 +800,21 @@ def _differences(a: Any, b: Any, prefix: str = "") -> list[str]:
 
 
 def checkpoint_differences(path: Path, meta: dict[str, Any]) -> list[str]:
-    """Where the run that wrote the checkpoint at `path` differs from `meta` (`_run_meta`'s):
+    """Where the run that wrote the checkpoint at `path` differs from `meta` (`run_meta`'s):
     dotted names; [] for the same task, x0 and parameter names."""
-    stored = _read_checkpoint(path, arrays=False)[0]["meta"]
+    stored = _read_checkpoint(path, arrays=False)[0].get("meta", {})
     return [] if stored == meta else _differences(stored, meta)
+
+
+def check_resumable(path: Path, meta: dict[str, Any]) -> None:
+    """Raise unless the checkpoint at `path` is readable and comes from the run `meta`
+    describes (`run_meta`): InputError for an unreadable, foreign or corrupted file,
+    ConfigError naming the differing keys for another run's."""
+    if diff := checkpoint_differences(path, meta):
+        raise ConfigError(
+            f"checkpoint {path} was written by a different run (differs in {diff}); "
+            "remove it or run without --resume"
+        )
 
 
 def _pareto_entries(history, target_rate) -> tuple[list[dict[str, Any]], dict[str, np.ndarray]]:
@@ -996,8 +1025,8 @@ def run_workflow(
     pop = population_size(spec, num_dims)
     out.mkdir(parents=True, exist_ok=True)
     target = task.align.target_rate
-    ckpt = out / "checkpoint.npz"
-    meta = _run_meta(task, x0, names)
+    ckpt = out / CHECKPOINT_FILE
+    meta = run_meta(task, x0, names)
     paths = {"checkpoint": str(ckpt)}
 
     key, eval_key0 = run_keys(spec.seed)
@@ -1017,11 +1046,7 @@ def run_workflow(
     history: list[GenerationRecord] = []
     resumed_from = None
     if resume and ckpt.exists():
-        if diff := checkpoint_differences(ckpt, meta):
-            raise ConfigError(
-                f"checkpoint {ckpt} was written by a different run (differs in {diff}); "
-                "remove it or run without --resume"
-            )
+        check_resumable(ckpt, meta)
         state, history, _ = load(ckpt, state_template=state_shape, record_template=record_shape)
         resumed_from = int(host(state.generation))
 

@@ -36,7 +36,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxgrip import api, geometry, grasp, optimize, parallel
-from mjxgrip.config import ConfigError, TaskSpec, apply_overrides, builtin_config, task_to_dict
+from mjxgrip.config import (
+    ConfigError,
+    InputError,
+    TaskSpec,
+    apply_overrides,
+    builtin_config,
+    task_to_dict,
+)
 
 __all__ = ["unit_to_design", "design_to_unit", "JointObjective", "cpu_budget", "run"]
 
@@ -643,26 +650,47 @@ def _run(
 ) -> dict[str, Any]:
     t_start = time.perf_counter()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     task, budget_msg = cpu_budget(task, preset_given=preset_given)
-    if budget_msg:
-        print(budget_msg, flush=True)
+    api.check_perturb_mode(task, "mjxgrip run")
     init = api.initial_design(task)
     api.check_design(init, task)
     _space(task)  # the search ranges, before the long preparation
+    x0 = design_to_unit(init, task)
+    names = [n for n, _, _ in _space(task)]
+    # Nothing is written into the run folder before a resume is known to be valid: its
+    # checkpoint exists and comes from this run, and its vision state is readable.
+    from mjxgrip import cache, files
+
+    vtask, run_state = api._vision_key(task), out / cache.RUN_FILE
+    own = None
+    if resume:
+        ckpt = out / optimize.CHECKPOINT_FILE
+        if not ckpt.is_file():
+            raise InputError(
+                f"--resume: {ckpt} does not exist, so there is nothing to resume in {str(out)!r}; "
+                "run without --resume to start a fresh run there"
+            )
+        optimize.check_resumable(ckpt, optimize.run_meta(task, x0, names))
+        own = cache.load_run_state(run_state, vtask, strict=True)
+        if own is None:
+            print(
+                f"warning: {run_state} is missing: the resumed run computes its vision state "
+                "again, so its result may differ from the uninterrupted run's",
+                flush=True,
+            )
+    files.check_writable_dir(out, "the run folder (--out)")
+    if budget_msg:
+        print(budget_msg, flush=True)
     print(
         f"preparing the task (engine {api.engine_label(task)}: scene, vision table of "
         f"{task.align.num_vision_scenes} scenes, runtime model)...",
         flush=True,
     )
-    from mjxgrip import cache
     from mjxgrip.vision import runtime_model_to_dict
 
     t0 = time.perf_counter()
     # A resumed run continues with the interrupted run's vision state (its runtime model is a
     # measurement: measured again it would differ, and so would the result).
-    vtask, run_state = api._vision_key(task), out / cache.RUN_FILE
-    own = cache.load_run_state(run_state, vtask) if resume else None
     if own is not None:
         api.pin_vision_state(vtask, own)
     ctx = api.task_context(task)
@@ -691,8 +719,6 @@ def _run(
     if mesh is not None:
         print(f"sharding each generation over {mesh.devices.size} devices", flush=True)
     primary = jax.process_index() == 0
-    x0 = design_to_unit(init, task)
-    names = [n for n, _, _ in _space(task)]
     # Host work for the report runs in threads while the device runs the re-selection and the
     # final evaluation: the convergence and Pareto plots, Fig. 3's table statistics from then
     # on and its plot once the final design is picked, Fig. 1's C MuJoCo rollouts of that
