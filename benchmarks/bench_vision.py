@@ -30,10 +30,10 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mjxgrip.kernels.ncc import ncc_fft, next_fast_len, prepare_templates
 
 from benchmarks.common import record, time_fn
 from mjxgrip.config import TaskSpec, VisionSpec
+from mjxgrip.kernels.ncc import ncc_fft, next_fast_len, prepare_templates
 from mjxgrip.vision import (
     build_template_bank,
     error_stats,

@@ -384,16 +384,32 @@ def check_design(design: Design, task: TaskSpec) -> None:
     """Host-side validation of a design batch: structure, shapes, NaN, bounds, sanity.
 
     Raises:
-      ValueError naming the field (and batch index) with the allowed range.
+      TypeError: not a Design, or a leaf that is not a real NumPy/JAX array (a list, str,
+        Python scalar, bool or complex array).
+      ValueError naming the field (and batch index) with the allowed range; an empty batch.
     """
     if not isinstance(design, Design):
         raise TypeError(f"design must be an mjxgrip.Design, got {type(design).__name__}")
     leaves = {f"finger.{k}": v for k, v in design.finger._asdict().items()}
     leaves["vision.theta_step_rad"] = design.vision.theta_step_rad
+    for k, v in leaves.items():
+        # arrays only: a list, str or Python scalar would be converted (or rejected) somewhere
+        # inside evaluate_batch; bool and complex arrays would be cast silently
+        if not isinstance(v, np.ndarray | jax.Array):
+            raise TypeError(
+                f"design.{k} is a {type(v).__name__}: give a float32 array of shape (D,) "
+                "(NumPy or JAX)"
+            )
+        if np.dtype(v.dtype).kind not in "fiu":
+            raise TypeError(
+                f"design.{k} has dtype {v.dtype}: give a real (float32) array of shape (D,)"
+            )
     shapes = {k: np.shape(v) for k, v in leaves.items()}
     first = next(iter(shapes.values()))
     if len(first) != 1:
         raise ValueError(f"design leaves need one leading batch axis (D,), got shape {first}")
+    if first[0] == 0:
+        raise ValueError("design batch is empty (D = 0): give at least one design")
     for k, s in shapes.items():
         if s != first:
             raise ValueError(f"design.{k} has shape {s}, expected {first} like the other fields")

@@ -149,7 +149,8 @@ def load_npz(path: str | Path, what: str, names: tuple[str, ...] | None = None) 
             f"{what} {path} is not an .npz archive ({problem}): a foreign or corrupted file"
         )
     try:
-        with np.load(path, allow_pickle=False) as z:
+        # numpy leaves a file it opened itself open when the zip is bad: open it here
+        with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:
             missing = [n for n in names or () if n not in z.files]
             if missing:
                 raise InputError(

@@ -535,3 +535,34 @@ def test_task_context_builds_the_scene_beside_the_vision_state(task, monkeypatch
     finally:
         release.set()
         api._task_context.cache_clear()
+
+
+@pytest.mark.parametrize(
+    "field,value,match",
+    [
+        ("cutdepth", "0.004", r"design.finger.cutdepth is a str"),
+        ("cutdepth", [0.004], r"design.finger.cutdepth is a list"),
+        ("force", np.array([True]), r"design.finger.force has dtype bool"),
+        ("force", np.array([20.0 + 1j]), r"design.finger.force has dtype complex128"),
+        ("length", np.zeros((0,), np.float32), r"empty \(D = 0\)"),
+    ],
+)
+def test_check_design_rejects_leaves_evaluate_batch_cannot_take(task, field, value, match):
+    d = api.initial_design(task)
+    finger = d.finger._replace(**{field: value})
+    if field == "length":  # an empty batch: every leaf empty
+        finger = jax.tree_util.tree_map(lambda x: np.zeros((0,), np.float32), d.finger)
+        d = d._replace(vision=api.VisionParams(np.zeros((0,), np.float32)))
+    with pytest.raises((TypeError, ValueError), match=match):
+        api.check_design(d._replace(finger=finger), task)
+
+
+def test_perturb_mode_uniform_is_refused_not_ignored(task, tmp_path):
+    t = dataclasses.replace(task, perturb=dataclasses.replace(task.perturb, mode="uniform"))
+    with pytest.raises(config.ConfigError, match=r"perturb.mode = 'uniform' .* mjxgrip align"):
+        api.align_report(t, tmp_path / "a", progress=False)
+    with pytest.raises(config.ConfigError, match=r"perturb.mode = 'uniform' .* mjxgrip run"):
+        workflow.run(t, tmp_path / "r", progress=False)
+    with pytest.raises(config.ConfigError, match=r"perturb.mode = 'uniform' .* evaluate_batch"):
+        api.task_context(t)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "r").exists()
