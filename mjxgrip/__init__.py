@@ -4,6 +4,7 @@ Public API (re-exports only):
   evaluate_batch, Design, VisionParams, Metrics, check_design, initial_design  (mjxgrip.api)
   FingerParams, PARAM_BOUNDS                                                    (mjxgrip.geometry)
   TaskSpec and the section specs, load_task                                     (mjxgrip.config)
+  minimize, MinimizeResult: CMA-ES on your own objective                        (mjxgrip.optimize)
 Modules: config, geometry, scene, grasp, vision, optimize, api, workflow, imprint, parallel, cli.
 """
 
@@ -42,6 +43,7 @@ _EXPORTS = {
         "mjxgrip.config",
     ),
     **dict.fromkeys(("PARAM_BOUNDS", "FingerParams"), "mjxgrip.geometry"),
+    **dict.fromkeys(("minimize", "MinimizeResult"), "mjxgrip.optimize"),
 }
 
 
@@ -91,6 +93,7 @@ __all__ = [
     "FingerSpec",
     "InputError",
     "Metrics",
+    "MinimizeResult",
     "OptimizeSpec",
     "PARAM_BOUNDS",
     "PartSpec",
@@ -103,5 +106,6 @@ __all__ = [
     "evaluate_batch",
     "initial_design",
     "load_task",
+    "minimize",
     "task_context",
 ]

@@ -87,6 +87,8 @@ __all__ = [
     "generation_step",
     "run_generations",
     "run_until",
+    "minimize",
+    "MinimizeResult",
     "compensation_margin",
     "joint_objective",
     "pareto_front",
@@ -469,6 +471,103 @@ def run_until(
 
 # ---------------------------------------------------------------------------------------------
 # Joint objective and Pareto front
+
+
+class MinimizeResult(NamedTuple):
+    """Outcome of `minimize` (arrays; device or traced).
+
+    Attributes:
+      x: (n,) the best point found, in the problem's own units, inside [lower, upper].
+      fun: its objective value (float32).
+      num_evals: objective evaluations (population x generations).
+      num_generations: generations run (fewer than asked when `target` was reached).
+      state: the final `OptState` (unit space), e.g. to continue with `run_until`.
+    """
+
+    x: jax.Array
+    fun: jax.Array
+    num_evals: jax.Array
+    num_generations: jax.Array
+    state: OptState
+
+
+def minimize(
+    key: jax.Array,
+    fun: Callable[[jax.Array], jax.Array],
+    x0: Any,
+    *,
+    lower: Any,
+    upper: Any,
+    num_generations: int = 300,
+    population: int = 0,
+    sigma_init: float = 0.25,
+    target: float = -math.inf,
+) -> MinimizeResult:
+    """Minimize a user's jittable `fun(x) -> scalar` over the box [lower, upper] with the
+    project's CMA-ES (validated against pycma in tests/test_optimize.py).
+
+    The search runs in unit space: x = lower + u * (upper - lower), and CMA-ES samples are
+    mapped into [0, 1] by pycma's periodic linear-quadratic transform (`bound_transform`), so
+    `fun` is only ever called inside the box. Pure and un-jitted: the caller may `jax.jit` it
+    (with `fun`, `num_generations` and `population` static) or `vmap` it over keys.
+
+    Args:
+      key: PRNG key (the whole run follows from it).
+      fun: objective of one point, `fun(x (n,)) -> ()`; vmapped over each generation.
+      x0: (n,) the start, inside the box.
+      lower, upper: (n,) finite bounds with lower < upper (or scalars for every coordinate).
+      num_generations: at most this many generations.
+      population: candidates per generation; 0 = the CMA-ES default 4 + floor(3 ln n).
+      sigma_init: initial step size as a fraction of the box (0.25: a quarter of each side).
+      target: stop once the best value is <= target.
+
+    Returns:
+      `MinimizeResult`.
+
+    Raises:
+      ValueError: bounds or x0 of the wrong shape, not finite, lower >= upper, or x0 outside the
+        box (checked when concrete).
+    """
+    x0 = jnp.asarray(x0, jnp.float32)
+    if x0.ndim != 1 or x0.shape[0] < 1:
+        raise ValueError(f"x0 must have shape (n,) with n >= 1, got {x0.shape}")
+    lo = jnp.broadcast_to(jnp.asarray(lower, jnp.float32), x0.shape)
+    hi = jnp.broadcast_to(jnp.asarray(upper, jnp.float32), x0.shape)
+    concrete = [_concrete(v) for v in (lo, hi, x0)]
+    if all(v is not None for v in concrete):
+        lo_, hi_, x_ = concrete
+        if not (np.all(np.isfinite(lo_)) and np.all(np.isfinite(hi_)) and np.all(lo_ < hi_)):
+            raise ValueError(f"bounds must be finite with lower < upper, got {lo_} and {hi_}")
+        if not (np.all(np.isfinite(x_)) and np.all((lo_ <= x_) & (x_ <= hi_))):
+            bad = np.flatnonzero(~((lo_ <= x_) & (x_ <= hi_))).tolist()
+            raise ValueError(f"x0 entries {bad} are outside the box [lower, upper]")
+    spec = OptimizeSpec(
+        num_generations=num_generations,
+        population=population,
+        sigma_init=sigma_init,
+        bounds="transform",
+    )
+    scale = hi - lo
+
+    def objective(_key, unit):
+        return jax.vmap(fun)(lo + unit * scale).astype(jnp.float32)
+
+    state = init_state(key, jnp.clip((x0 - lo) / scale, 0.0, 1.0), spec=spec)
+    state = run_until(
+        key,
+        state,
+        objective=objective,
+        spec=spec,
+        target_fitness=target,
+        max_generations=num_generations,
+    )
+    return MinimizeResult(
+        x=lo + state.best_unit * scale,
+        fun=state.best_fitness,
+        num_evals=state.num_evals,
+        num_generations=state.generation,
+        state=state,
+    )
 
 
 def compensation_margin(compensation_rate: jax.Array, target_rate: float) -> jax.Array:

@@ -649,3 +649,54 @@ def test_bad_inputs_give_clear_errors(tmp_path):
             _task(), tmp_path / "x", evaluate=_design_problem, x0=X0_3, param_names=["a"]
         )
     assert not (tmp_path / "x").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# The public entry: CMA-ES on a user's own objective
+
+
+def test_minimize_a_bounded_rosenbrock_like_pycma():
+    """`mjxgrip.minimize` on a 4-D Rosenbrock whose optimum the box cuts off (x1 <= 0.8): it
+    reaches pycma's constrained optimum (pycma with the same bound transform, float64)."""
+    import mjxgrip
+
+    lo, hi = np.full(4, -2.0), np.array([0.8, 0.8, 2.0, 2.0])
+    x0 = np.full(4, -1.0)
+
+    def rosen(x):
+        return (100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1.0 - x[:-1]) ** 2).sum()
+
+    res = jax.jit(
+        lambda k: mjxgrip.minimize(k, rosen, x0, lower=lo, upper=hi, num_generations=400)
+    )(jax.random.key(0))
+    es = cma.CMAEvolutionStrategy(
+        x0, 0.25 * 2.8, {"bounds": [lo.tolist(), hi.tolist()], "seed": 1, "verbose": -9}
+    )
+    es.optimize(lambda x: float(rosen(np.asarray(x))))
+    f_ref, x_ref = es.result.fbest, np.asarray(es.result.xbest)
+    assert x_ref[0] == pytest.approx(0.8, abs=1e-9)  # on the bound: the box is active
+    x, f = np.asarray(res.x, np.float64), float(res.fun)
+    assert np.all((lo <= x) & (x <= hi))
+    # Tolerances: our objective runs in float32, whose rounding near f* ~ 0.5 is a few ulps
+    # (ulp(0.5) = 6e-8): |f - f*| <= 16 ulps = 1e-6. Along the free coordinates f - f* ~
+    # dx' H dx / 2, so the point agrees to sqrt(2 * 1e-6 / lambda_min(H)); the bound one to
+    # float32 rounding of 0.8.
+    f_tol = 16 * np.spacing(np.float32(0.5))
+    assert abs(f - f_ref) <= f_tol, (f, f_ref)
+    h = jax.hessian(lambda z: rosen(jnp.concatenate([jnp.asarray(x_ref[:1]), z])))(
+        jnp.asarray(x_ref[1:])
+    )
+    lam = float(np.linalg.eigvalsh(np.asarray(h, np.float64)).min())
+    assert lam > 0
+    np.testing.assert_allclose(x[1:], x_ref[1:], atol=np.sqrt(2 * f_tol / lam))
+    assert x[0] == pytest.approx(0.8, abs=1e-6)
+    assert int(res.num_evals) == 400 * mo.population_size(OptimizeSpec(population=0), 4)
+
+
+def test_minimize_bad_bounds_are_clear():
+    import mjxgrip
+
+    with pytest.raises(ValueError, match="lower < upper"):
+        mjxgrip.minimize(jax.random.key(0), jnp.sum, np.zeros(2), lower=1.0, upper=0.0)
+    with pytest.raises(ValueError, match=r"x0 entries \[1\] are outside"):
+        mjxgrip.minimize(jax.random.key(0), jnp.sum, np.array([0.0, 3.0]), lower=-1, upper=1)
