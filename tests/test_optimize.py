@@ -383,7 +383,7 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch, step2):
     with pytest.raises(ValueError, match=r"state\.es\.\w+ is float32\[2\], expected float32\[3\]"):
         mo.load_checkpoint(path, state_template=other)
     (tmp_path / "bad.npz").write_bytes(b"not a checkpoint")
-    with pytest.raises(ValueError, match="unreadable"):
+    with pytest.raises(ValueError, match=r"bad.npz is not an .npz archive"):
         mo.load_checkpoint(tmp_path / "bad.npz", state_template=shapes[0])
 
 
