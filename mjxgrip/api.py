@@ -323,8 +323,25 @@ def _in_thread(fn: Callable[..., Any], *args: Any, name: str) -> Future:
     return future
 
 
+def check_perturb_mode(task: TaskSpec, where: str = "evaluate_batch") -> None:
+    """Refuse `perturb.mode = "uniform"`: `mjxgrip align`, `mjxgrip run` and `evaluate_batch`
+    roll out the regular grid (perturb.x_mm, y_mm, theta_deg) only, and would otherwise ignore
+    the mode while reporting it (`grasp.sample_perturbations` draws the uniform samples for a
+    caller's own rollouts).
+
+    Raises:
+      ConfigError naming perturb.mode and `where`.
+    """
+    if task.perturb.mode != "grid":
+        raise ConfigError(
+            f"perturb.mode = {task.perturb.mode!r} is not supported by {where}, which rolls out "
+            "the grid perturb.x_mm, y_mm, theta_deg: set perturb.mode = 'grid'"
+        )
+
+
 @functools.lru_cache(maxsize=8)
 def _task_context(task: TaskSpec) -> TaskContext:
+    check_perturb_mode(task)
     grasp.check_grid_centred(task.perturb)
     part = task_part(task.part)
     check_task(task, part)
@@ -371,16 +388,32 @@ def check_design(design: Design, task: TaskSpec) -> None:
     """Host-side validation of a design batch: structure, shapes, NaN, bounds, sanity.
 
     Raises:
-      ValueError naming the field (and batch index) with the allowed range.
+      TypeError: not a Design, or a leaf that is not a real NumPy/JAX array (a list, str,
+        Python scalar, bool or complex array).
+      ValueError naming the field (and batch index) with the allowed range; an empty batch.
     """
     if not isinstance(design, Design):
         raise TypeError(f"design must be an mjxgrip.Design, got {type(design).__name__}")
     leaves = {f"finger.{k}": v for k, v in design.finger._asdict().items()}
     leaves["vision.theta_step_rad"] = design.vision.theta_step_rad
+    for k, v in leaves.items():
+        # arrays only: a list, str or Python scalar would be converted (or rejected) somewhere
+        # inside evaluate_batch; bool and complex arrays would be cast silently
+        if not isinstance(v, np.ndarray | jax.Array):
+            raise TypeError(
+                f"design.{k} is a {type(v).__name__}: give a float32 array of shape (D,) "
+                "(NumPy or JAX)"
+            )
+        if np.dtype(v.dtype).kind not in "fiu":
+            raise TypeError(
+                f"design.{k} has dtype {v.dtype}: give a real (float32) array of shape (D,)"
+            )
     shapes = {k: np.shape(v) for k, v in leaves.items()}
     first = next(iter(shapes.values()))
     if len(first) != 1:
         raise ValueError(f"design leaves need one leading batch axis (D,), got shape {first}")
+    if first[0] == 0:
+        raise ValueError("design batch is empty (D = 0): give at least one design")
     for k, s in shapes.items():
         if s != first:
             raise ValueError(f"design.{k} has shape {s}, expected {first} like the other fields")
@@ -805,9 +838,11 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
     """
     from tqdm.auto import tqdm
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    from mjxgrip.files import check_writable_dir
+
+    check_perturb_mode(task, "mjxgrip align")
     grasp.check_grid_centred(task.perturb)
+    out = check_writable_dir(out_dir, "the output folder (--out)")
     params = geometry.FingerParams.from_spec(task.finger)
     imprint = task.finger.kind == "imprint"
     # an imprint finger has no cut-out parameters; its blank, jaw and force bounds still apply

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxgrip.config import TaskSpec, task_to_dict
+from mjxgrip.config import InputError, TaskSpec, task_to_dict
 from mjxgrip.kernels.ncc import ncc_flops
 from mjxgrip.vision.errors import (
     error_model,
@@ -429,20 +429,20 @@ def read_image(image_path: str, task: TaskSpec) -> np.ndarray:
     if not os.access(p, os.R_OK):
         raise PermissionError(f"image {name} is not readable (permission denied)")
     if p.stat().st_size == 0:
-        raise ValueError(f"image {name} is an empty file (0 bytes)")
+        raise InputError(f"image {name} is an empty file (0 bytes)")
     raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     if raw is None or raw.size == 0:
-        raise ValueError(
+        raise InputError(
             f"image {name} could not be decoded: not an image format OpenCV reads "
             "(PNG, JPEG, TIFF, BMP, ...) or a damaged file"
         )
     if raw.ndim == 3:
         raw = cv2.cvtColor(raw, cv2.COLOR_BGRA2GRAY if raw.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
     if raw.dtype not in (np.uint8, np.uint16):
-        raise ValueError(f"image {name} has {raw.dtype} pixels: only 8- or 16-bit images")
+        raise InputError(f"image {name} has {raw.dtype} pixels: only 8- or 16-bit images")
     w, h = task.vision.image_width_px, task.vision.image_height_px
     if raw.shape != (h, w):
-        raise ValueError(
+        raise InputError(
             f"image {name} is {raw.shape[1]}x{raw.shape[0]} (WxH) but the camera "
             f"(vision.image_width_px x image_height_px) is {w}x{h}: use the calibrated camera's "
             "full-size images, or set the camera keys for this size"
