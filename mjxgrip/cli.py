@@ -126,8 +126,11 @@ def cmd_locate(args) -> int:
     from mjxgrip.vision import locate_report
 
     task = _task(args)
-    if not Path(args.image).is_file():
-        raise InputError(f"image {args.image!r} not found")
+    image = Path(args.image)
+    if image.is_dir():
+        raise InputError(f"image {args.image!r} is a directory, not an image file")
+    if not image.is_file():
+        raise InputError(f"image not found: {args.image}")
     check_writable_dir(args.out, "--out")
     res = locate_report(args.image, task, Path(args.out))
     print(json.dumps(res, indent=2, default=str))

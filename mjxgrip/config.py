@@ -115,9 +115,13 @@ class PartSpec:
         _check_choice("part", "kind", self.kind, ("default", "mesh"))
         _check_choice("part", "units", self.units, ("m", "mm", "in"))
         _check_choice("part", "symmetry", self.symmetry, ("none", "axial", "n-fold"))
-        if self.symmetry == "n-fold":
-            _check_range("part", "symmetry_order", self.symmetry_order, 2, 360)
-        elif self.symmetry_order != 1:
+        _check_range("part", "symmetry_order", self.symmetry_order, 1, 360)
+        if self.symmetry == "n-fold" and self.symmetry_order < 2:
+            raise ConfigError(
+                f"part.symmetry_order = {self.symmetry_order!r} is out of range for part.symmetry "
+                "= 'n-fold': allowed [2, 360]"
+            )
+        if self.symmetry != "n-fold" and self.symmetry_order != 1:
             raise ConfigError(
                 f"part.symmetry_order = {self.symmetry_order!r} is only used with part.symmetry "
                 f"= 'n-fold' (got part.symmetry = {self.symmetry!r}); leave it at 1"
@@ -205,17 +209,19 @@ JAW_SERVO_KV_N_S_M = 63.0
 
 @dataclasses.dataclass(frozen=True)
 class SimSpec:
-    """Physics and the grasp schedule (approach -> close -> lift -> hold)."""
+    """Physics and the grasp schedule (approach -> close -> lift -> hold).
 
-    # Contact model (docs/physics.md): rigid-body Coulomb friction is what real fingers obey, and
-    # MuJoCo's soft contacts creep under any tangential load. Measured on closed forms (lateral
-    # capture of a round boss by V-grooves, a part on a tilted plane, the wedge's holding force):
-    # the elliptic cone at impratio 100 removes the creep (a held lever drifts < 1 um over the
-    # hold; at impratio 1 its capture followed the frictionless groove mouth at any friction), and
-    # a 1 ms step with a 2 ms contact time constant keeps the contact stiff enough (0.34 mm
-    # penetration at 80 N on the 20 g lever) that outcomes do not depend on force or part mass.
-    # Newton stops at its tolerance (at most 9-15 iterations were used); the caps only bound the
-    # hardest steps.
+    Contact model (docs/physics.md): rigid-body Coulomb friction is what real fingers obey, and
+    MuJoCo's soft contacts creep under any tangential load. Measured on closed forms (lateral
+    capture of a round boss by V-grooves, a part on a tilted plane, the wedge's holding force):
+    the elliptic cone at impratio 100 removes the creep (a held lever drifts < 1 um over the
+    hold; at impratio 1 its capture followed the frictionless groove mouth at any friction), and
+    a 1 ms step with a 2 ms contact time constant keeps the contact stiff enough (0.3 mm
+    penetration at 80 N on the 20 g lever) that outcomes depend neither on force nor on part
+    mass. Newton stops at its tolerance (at most 9-16 iterations were used); the caps only bound
+    the hardest steps.
+    """
+
     timestep_s: float = 0.001
     iterations: int = 50
     ls_iterations: int = 20

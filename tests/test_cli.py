@@ -87,7 +87,7 @@ def test_config_command_round_trips_with_generated_docs(tmp_path, capsys):
     assert len(keys) == sum(len(v) for v in config.task_to_dict(config.TaskSpec()).values())
     assert all(lines[i - 1].startswith("#") for i in keys)
     by_key = {lines[i].split(" = ")[0]: lines[i - 1] for i in keys}
-    assert by_key["timestep_s"] == "# unit s | allowed [0.0001, 0.01]"
+    assert by_key["timestep_s"] == "# unit s | allowed [0.0001, 0.0015]"
     assert "unit N" in by_key["force_n"] and "[0, 200]" in by_key["force_n"]
     assert "gripping force" in by_key["force_n"]  # geometry.FingerParams' docstring
     assert "allowed one of ['m', 'mm', 'in'] | units of the mesh file" in by_key["units"]

@@ -57,7 +57,8 @@ def test_file_and_dotted_overrides(tmp_path):
         ("[part]\nsymmetry = 'round'\n", r"part.symmetry = 'round' is not allowed"),
         (
             "[part]\nsymmetry = 'n-fold'\n",
-            r"part.symmetry_order = 1 is out of range: allowed \[2, 360\]",
+            r"part.symmetry_order = 1 is out of range for part.symmetry = 'n-fold': allowed "
+            r"\[2, 360\]",
         ),
         (
             "[part]\nsymmetry = 'axial'\nsymmetry_order = 4\n",

@@ -201,9 +201,9 @@ def test_flat_worlds_equal_chunked_designs_x_perturbations(short_task, compiled)
     # states. With creeping contacts (impratio 1) they agreed to 0.1 mm; with sticking
     # (Coulomb) contacts a rounding difference can stop the part a little elsewhere while it is
     # still settling at the end of this 20 ms hold: 0.11 mm at the centred grasp of the 4.5 mm
-    # groove (2-core AMD EPYC). Bounded at half the alignment tolerance, the scale at which two
-    # layouts would tell a different outcome.
-    _assert_same_grasps(of, oc, xy_m=0.25e-3, theta=0.2 * DEG)
+    # groove, 0.20 deg in yaw (2-core AMD EPYC). Bounded at half the alignment tolerances, the
+    # scale at which two layouts would tell a different outcome.
+    _assert_same_grasps(of, oc, xy_m=0.25e-3, theta=0.5 * DEG)
 
 
 def _warp_ready() -> bool:
