@@ -6,8 +6,8 @@ jitted MJX function returns only small per-rollout results, so timing excludes l
 compile time is reported separately. Each record carries a quality checksum (success and aligned
 counts of the batch, NaN count) so a speed-up that breaks the physics shows.
 
-Env: MJXGRIP_BENCH_IMPL=jax|warp picks the MJX implementation (default jax);
-MJXGRIP_BENCH_BATCHES=1024,8192 overrides the MJX batch sizes, MJXGRIP_BENCH_C the C batch.
+Flags (benchmarks.run): --impl jax|warp picks the MJX implementation (default jax);
+--batches 1024,8192 overrides the MJX batch sizes, --c-batch the C batch.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.common import record, time_fn
+from benchmarks.suite import Options
 from mjxgrip import config, geometry, grasp, scene
 
 SIZES = {
@@ -29,12 +30,12 @@ SIZES = {
 }
 
 
-def _sizes(size: str) -> dict:
-    cfg = dict(SIZES[size])
-    if os.environ.get("MJXGRIP_BENCH_BATCHES"):
-        cfg["mjx"] = [int(b) for b in os.environ["MJXGRIP_BENCH_BATCHES"].split(",")]
-    if os.environ.get("MJXGRIP_BENCH_C"):
-        cfg["c"] = int(os.environ["MJXGRIP_BENCH_C"])
+def _sizes(opts: Options) -> dict:
+    cfg = dict(SIZES[opts.size])
+    if opts.batches:
+        cfg["mjx"] = list(opts.batches)
+    if opts.c_batch:
+        cfg["c"] = opts.c_batch
     return cfg
 
 
@@ -63,8 +64,8 @@ def _quality(sc, task, snaps, stroke) -> dict:
     }
 
 
-def bench_c(size: str) -> list[dict]:
-    cfg = _sizes(size)
+def bench_c(opts: Options) -> list[dict]:
+    cfg = _sizes(opts)
     task, sc, perts, params = _setup(cfg["c"])
     steps = len(grasp.control_schedule(task))
     threads = os.cpu_count() or 1
@@ -121,17 +122,17 @@ def _bench_mjx_one(n: int, repeats: int, impl: str) -> dict:
     )
 
 
-def bench_mjx(size: str) -> list[dict]:
-    cfg = _sizes(size)
-    impl = os.environ.get("MJXGRIP_BENCH_IMPL", "jax")
+def bench_mjx(opts: Options) -> list[dict]:
+    cfg = _sizes(opts)
+    impl = opts.impl or "jax"
     return [_bench_mjx_one(n, cfg["repeats"], impl) for n in cfg["mjx"]]
 
 
-def bench_ratio(size: str) -> list[dict]:
+def bench_ratio(opts: Options) -> list[dict]:
     """MJX vs C on the same machine in one run: the headline ratio."""
     t0 = time.time()
-    c = bench_c(size)
-    m = bench_mjx(size)
+    c = bench_c(opts)
+    m = bench_mjx(opts)
     best = max(m, key=lambda r: r["rollouts_per_s"])
     ratio = best["rollouts_per_s"] / c[0]["rollouts_per_s"]
     summary = record(
@@ -143,6 +144,3 @@ def bench_ratio(size: str) -> list[dict]:
         wall_s=time.time() - t0,
     )
     return c + m + [summary]
-
-
-BENCHMARKS = {"grasp_c": bench_c, "grasp_mjx": bench_mjx, "grasp_ratio": bench_ratio}

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.common import record, time_fn
+from benchmarks.suite import Options
 from mjxgrip import optimize as mo
 from mjxgrip.config import OptimizeSpec
 
@@ -60,7 +61,8 @@ def _record(name: str, size: str, spec, spec_dict: dict, timing: dict, best: flo
     )
 
 
-def bench_step_loop(size: str) -> list[dict]:
+def bench_step_loop(opts: Options) -> list[dict]:
+    size = opts.size
     spec, key, state0, spec_dict = _setup(size)
     step = jax.jit(functools.partial(mo.generation_step, objective=_toy, spec=spec))
     out = {}
@@ -82,7 +84,8 @@ def bench_step_loop(size: str) -> list[dict]:
     return [_record("optimize_step_loop", size, spec, spec_dict, timing, best)]
 
 
-def bench_scan(size: str) -> list[dict]:
+def bench_scan(opts: Options) -> list[dict]:
+    size = opts.size
     spec, key, state0, spec_dict = _setup(size)
     run_scan = jax.jit(
         functools.partial(
@@ -94,6 +97,3 @@ def bench_scan(size: str) -> list[dict]:
     timing = time_fn(lambda: best_fn(key, state0).block_until_ready(), repeats=5, warmup=1)
     best = float(best_fn(key, state0))
     return [_record("optimize_scan", size, spec, spec_dict, timing, best)]
-
-
-BENCHMARKS = {"optimize_step_loop": bench_step_loop, "optimize_scan": bench_scan}

@@ -8,21 +8,20 @@ returns per-rollout status and flags only, so timing excludes large transfers. E
 carries the quality checksum of bench_grasp (success / aligned / failure counts, NaN count).
 
 Device counts: powers of two up to this process's local devices, plus all of them
-(MJXGRIP_BENCH_DEVICES=1,2,4 overrides). With several processes (`srun`, `mpirun`, or
+(`--devices 1,2,4` overrides). With several processes (`srun`, `mpirun`, or
 JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID) each process first measures its own
 local devices, then all processes measure the global mesh together; process 0 returns every
 process's records (host, device and process index in each), so `benchmarks.run` writes one
 JSONL file. Batch scripts: benchmarks/slurm/.
 
-Env: MJXGRIP_BENCH_SCALE=designs_per_device,perturbations overrides the per-device batch;
-MJXGRIP_BENCH_IMPL=jax|warp the MJX implementation. "tiny" runs the short test schedule on CPU
+Flags (benchmarks.run): --scale DESIGNS_PER_DEVICE,PERTURBATIONS overrides the per-device batch;
+--impl jax|warp the MJX implementation. "tiny" runs the short test schedule on CPU
 (XLA_FLAGS=--xla_force_host_platform_device_count=2 gives it two devices).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import os
 import platform
 
 import jax
@@ -30,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.common import record, time_fn
+from benchmarks.suite import Options
 from mjxgrip import config, geometry, grasp, parallel, scene
 
 SIZES = {
@@ -39,23 +39,19 @@ SIZES = {
 }
 
 
-def _sizes(size: str) -> dict:
-    cfg = dict(SIZES[size])
-    if os.environ.get("MJXGRIP_BENCH_SCALE"):
-        d, p = (int(x) for x in os.environ["MJXGRIP_BENCH_SCALE"].split(","))
-        cfg["designs_per_device"], cfg["perturbations"] = d, p
+def _sizes(opts: Options) -> dict:
+    cfg = dict(SIZES[opts.size])
+    if opts.scale:
+        cfg["designs_per_device"], cfg["perturbations"] = opts.scale
     return cfg
 
 
-def _counts(num_local: int) -> list[int]:
-    if os.environ.get("MJXGRIP_BENCH_DEVICES"):
-        counts = [int(x) for x in os.environ["MJXGRIP_BENCH_DEVICES"].split(",")]
-        bad = [c for c in counts if not 1 <= c <= num_local]
+def _counts(num_local: int, given: tuple[int, ...] | None = None) -> list[int]:
+    if given:
+        bad = [c for c in given if not 1 <= c <= num_local]
         if bad:
-            raise ValueError(
-                f"MJXGRIP_BENCH_DEVICES has {bad}: allowed [1, {num_local}] local devices"
-            )
-        return sorted(set(counts))
+            raise ValueError(f"--devices has {bad}: allowed [1, {num_local}] local devices")
+        return sorted(set(given))
     counts = {num_local}
     k = 1
     while k < num_local:
@@ -132,10 +128,11 @@ def _measure(mesh, sc, task, mx, impl, cfg, scope: str) -> dict:
     }
 
 
-def bench_scale(size: str) -> list[dict]:
+def bench_scale(opts: Options) -> list[dict]:
+    size = opts.size
     info = parallel.initialize_distributed()
-    cfg = _sizes(size)
-    impl = os.environ.get("MJXGRIP_BENCH_IMPL", "jax")
+    cfg = _sizes(opts)
+    impl = opts.impl or "jax"
     task = _task(cfg["short"])
     sc = scene.build_scene(task)
     # put_model's default device is jax.devices()[0], which belongs to process 0
@@ -150,7 +147,7 @@ def bench_scale(size: str) -> list[dict]:
         "size": size,
     }
     runs = []
-    for k in _counts(jax.local_device_count()):
+    for k in _counts(jax.local_device_count(), opts.devices):
         # this process's own first k devices (all of them with one process)
         mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:k]), (parallel.BATCH_AXIS,))
         runs.append(_measure(mesh, sc, task, mx, impl, cfg, "local"))
@@ -187,6 +184,3 @@ def bench_scale(size: str) -> list[dict]:
     )
     everything = parallel.gather_records(recs)
     return everything if parallel.is_primary() else []
-
-
-BENCHMARKS = {"grasp_scale": bench_scale}

@@ -13,11 +13,11 @@ Same task, same templates, same images, same scores (TM_CCOEFF_NORMED with the b
 Each record carries compile time (JAX), median/min seconds per image, throughput, a quality
 checksum on the benchmark images (angle-error std, gross failures, agreement with the
 exhaustive search), the design's counted bytes per image and the memory-traffic floor they
-imply at the device's HBM bandwidth (MJXGRIP_HBM_GBS overrides the table below), and speed-ups
+imply at the device's HBM bandwidth (`--hbm-gbs` overrides the table below), and speed-ups
 against both OpenCV baselines. `vision_accuracy` checks, on >= 1000 scenes (full size), that the
 fast path keeps the exhaustive search's error statistics.
 
-Env: MJXGRIP_BENCH_N=36,360 overrides the template counts.
+Flags (benchmarks.run): --templates 36,360 overrides the template counts.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.common import record, time_fn
+from benchmarks.suite import Options
 from mjxgrip.config import TaskSpec, VisionSpec
 from mjxgrip.kernels.ncc import ncc_fft, next_fast_len, prepare_templates
 from mjxgrip.vision import (
@@ -101,9 +102,9 @@ def _task(hd: bool, batch: int) -> TaskSpec:
     return TaskSpec(vision=v)
 
 
-def _hbm(device_kind: str) -> float | None:
-    if os.environ.get("MJXGRIP_HBM_GBS"):
-        return float(os.environ["MJXGRIP_HBM_GBS"]) * 1e9
+def _hbm(device_kind: str, given_gbs: float | None = None) -> float | None:
+    if given_gbs:
+        return given_gbs * 1e9
     for k, v in HBM_BYTES_PER_S.items():
         if k in device_kind:
             return v
@@ -248,15 +249,16 @@ def _bench_n(task, n: int, images, truth, cfg: dict) -> dict[str, dict]:
     return results
 
 
-def bench_match(size: str) -> list[dict]:
+def bench_match(opts: Options) -> list[dict]:
+    size = opts.size
     cfg = dict(SIZES[size])
-    if os.environ.get("MJXGRIP_BENCH_N"):
-        cfg["n"] = [int(n) for n in os.environ["MJXGRIP_BENCH_N"].split(",")]
+    if opts.templates:
+        cfg["n"] = list(opts.templates)
     task = _task(cfg["hd"], cfg["jax_images"])
     spec = task.vision
     images, truth = render_scene_set(jax.random.key(1), task, cfg["jax_images"])
     images.block_until_ready()
-    bw = _hbm(jax.devices()[0].device_kind)
+    bw = _hbm(jax.devices()[0].device_kind, opts.hbm_gbs)
     recs = []
     for n in cfg["n"]:
         results = _bench_n(task, n, images, truth, cfg)
@@ -281,8 +283,9 @@ def bench_match(size: str) -> list[dict]:
     return recs
 
 
-def bench_accuracy(size: str) -> list[dict]:
+def bench_accuracy(opts: Options) -> list[dict]:
     """Fast path vs exhaustive search on >= 1000 scenes at 1 deg (N = 360)."""
+    size = opts.size
     cfg = SIZES[size]
     num = cfg["accuracy_scenes"] or 64
     n = 360 if cfg["hd"] else 36
@@ -322,6 +325,3 @@ def bench_accuracy(size: str) -> list[dict]:
             spec=dataclasses.asdict(spec),
         )
     ]
-
-
-BENCHMARKS = {"vision_match": bench_match, "vision_accuracy": bench_accuracy}

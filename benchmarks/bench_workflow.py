@@ -2,11 +2,11 @@
 does) timed from the task's preparation to the written report, with each generation's seconds
 (32 designs x 1024 grasps + vision at "full") printed as it finishes.
 
-Env: MJXGRIP_BENCH_GENERATIONS: generations to run (default: the task's 30 at "full"; fewer
-gives a projection to the task's count). MJXGRIP_BENCH_SET: `section.key=value` overrides
-separated by ";" (e.g. "engine.impl=jax"). MJXGRIP_BENCH_REPORT: keep the run's report folder
-there (default: a temporary folder). MJXGRIP_BENCH_STACKS: sample the main thread's stack every
-20 ms and write where its time went, as spans of the same innermost mjxgrip call, to that file.
+Flags (benchmarks.run): --generations N: generations to run (default: the task's 30 at "full";
+fewer gives a projection to the task's count). --set section.key=value (repeatable): task
+overrides (e.g. --set engine.impl=jax). --keep-report DIR: keep the run's report folder there
+(default: a temporary folder). --stacks FILE: sample the main thread's stack every 20 ms and
+write where its time went, as spans of the same innermost mjxgrip call, to that file.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ import contextlib
 import dataclasses
 import json
 import logging
-import os
 import sys
 import tempfile
 import time
@@ -24,6 +23,7 @@ from pathlib import Path
 import jax
 
 from benchmarks.common import record
+from benchmarks.suite import Options
 from mjxgrip import api, config, workflow
 
 SIZES = {
@@ -33,16 +33,15 @@ SIZES = {
 }
 
 
-def _task(size: str) -> config.TaskSpec:
-    sets = [x.strip() for x in os.environ.get("MJXGRIP_BENCH_SET", "").split(";") if x.strip()]
-    return config.load_task(SIZES[size]["preset"], sets)
+def _task(opts: Options) -> config.TaskSpec:
+    return config.load_task(SIZES[opts.size]["preset"], list(opts.sets))
 
 
-def bench_context(size: str) -> list[dict]:
+def bench_context(opts: Options) -> list[dict]:
     """Task preparation stages of the default task: scene, vision table, runtime model."""
     from mjxgrip import scene, vision
 
-    task = _task(size)
+    task = _task(opts)
     t0 = time.perf_counter()
     scene.build_scene(task)
     t1 = time.perf_counter()
@@ -187,7 +186,7 @@ class _Stamped:
         return getattr(self._stream, name)
 
 
-def bench_workflow(size: str) -> list[dict]:
+def bench_workflow(opts: Options) -> list[dict]:
     # the task preparation's parts (vision table, runtime model) are logged at INFO
     logging.basicConfig(format="%(name)s: %(message)s")
     logging.getLogger("mjxgrip").setLevel(logging.INFO)
@@ -195,11 +194,9 @@ def bench_workflow(size: str) -> list[dict]:
 
     # as `mjxgrip run` does; off unless MJXGRIP_CACHE_DIR names a folder (benchmarks/run.py)
     xla_cache = enable_compilation_cache()
-    task = _task(size)
+    task = _task(opts)
     full_gens = task.optimize.num_generations
-    gens = int(
-        os.environ.get("MJXGRIP_BENCH_GENERATIONS") or SIZES[size]["generations"] or full_gens
-    )
+    gens = int(opts.generations or SIZES[opts.size]["generations"] or full_gens)
     task = dataclasses.replace(
         task, optimize=dataclasses.replace(task.optimize, num_generations=gens)
     )
@@ -216,9 +213,9 @@ def bench_workflow(size: str) -> list[dict]:
         )
         last[0] = now
 
-    keep = os.environ.get("MJXGRIP_BENCH_REPORT")  # keep the report folder there
+    keep = opts.keep_report  # keep the report folder there
     stamped = contextlib.redirect_stdout(_Stamped(sys.stdout, t0))
-    stacks = _sample_stacks(os.environ.get("MJXGRIP_BENCH_STACKS"), t0)
+    stacks = _sample_stacks(opts.stacks, t0)
     with tempfile.TemporaryDirectory() as tmp, _watch_compiles(t0) as compiles, stamped, stacks:
         folder = Path(keep or tmp)
         rep = workflow.run(
@@ -244,7 +241,7 @@ def bench_workflow(size: str) -> list[dict]:
         record(
             "workflow_default",
             engine=api.engine_label(task),
-            overrides=os.environ.get("MJXGRIP_BENCH_SET", ""),
+            overrides=";".join(opts.sets),
             generations_run=gens,
             population=workflow.population(task),
             grasps_per_design=workflow.num_grasps(task),
@@ -289,6 +286,3 @@ def bench_workflow(size: str) -> list[dict]:
             ],
         )
     ]
-
-
-BENCHMARKS = {"workflow_default": bench_workflow, "task_context": bench_context}

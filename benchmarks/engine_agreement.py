@@ -6,8 +6,12 @@ each MJX implementation, the three engines' capability boxes (half-widths in mm,
 success/aligned counts, and each engine's wall time for the batch (compile separate).
 
     python -m benchmarks.engine_agreement --impls jax,warp --out DIR
+    python -m benchmarks.run -f engine_agreement [--impl jax,warp] [--size tiny]
 
-Writes DIR/engine_agreement.json and prints one line per family x grid x implementation.
+The first writes DIR/engine_agreement.json and prints one line per family x grid x
+implementation; the second appends one record (the rows, and the least and mean share of
+identical aligned flags over them) to the benchmark history. "tiny" runs the flat family on
+grid A only.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from benchmarks.common import record
 from mjxgrip import config, geometry, grasp
 from mjxgrip import scene as scene_lib
 
@@ -62,17 +67,20 @@ def _outcomes(sc, task, snaps, stroke, shape):
     return np.asarray(out.aligned[0]), np.asarray(out.status[0])
 
 
-def run(impls, out_dir=None):
+def run(impls, out_dir=None, families=None, grids=None):
+    """Compare C MuJoCo with each MJX implementation in `impls` on `families` x `grids` (names
+    in FAMILIES and GRIDS; default all); returns the record (and writes it under `out_dir`)."""
     base = config.load_task()
     rows = []
-    for fam, finger in FAMILIES.items():
+    for fam in families or FAMILIES:
+        finger = FAMILIES[fam]
         task = config.apply_overrides(base, {"finger": finger})
         sc = scene_lib.build_scene(task)
         params = jax.tree_util.tree_map(
             lambda x: np.asarray(x)[None], geometry.FingerParams.from_spec(task.finger)
         )
-        grids = {g: _grid(task, spec) for g, spec in GRIDS.items()}
-        allp = np.concatenate([p for _, p, _ in grids.values()])
+        grids_here = {g: _grid(task, GRIDS[g]) for g in grids or GRIDS}
+        allp = np.concatenate([p for _, p, _ in grids_here.values()])
         t0 = time.perf_counter()
         c_snaps = grasp.simulate_c(sc, task, params, allp)
         c_s = time.perf_counter() - t0
@@ -93,7 +101,7 @@ def run(impls, out_dir=None):
             snaps = grasp.Snapshots(*(np.asarray(x, np.float64) for x in snaps))
             results[impl] = (snaps, run_s, compile_s)
         start = 0
-        for g, (gtask, perts, shape) in grids.items():
+        for g, (gtask, perts, shape) in grids_here.items():
             sl = slice(start, start + len(perts))
             start += len(perts)
             per = {}
@@ -129,6 +137,30 @@ def run(impls, out_dir=None):
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         (Path(out_dir) / "engine_agreement.json").write_text(json.dumps(record, indent=1))
     return record
+
+
+def bench(opts) -> list[dict]:
+    """The registered benchmark (benchmarks/suite.py): one record of `run`'s rows with the
+    headline agreement, the least and the mean share of identical aligned flags."""
+    impls = [i for i in (opts.impl or "jax").split(",") if i]
+    tiny = opts.size == "tiny"
+    res = run(impls, families=["flat"] if tiny else None, grids=["A"] if tiny else None)
+    same = [
+        e["identical_vs_c"]
+        for r in res["rows"]
+        for e in r["engines"].values()
+        if "identical_vs_c" in e
+    ]
+    return [
+        record(
+            "engine_agreement",
+            impls=",".join(impls),
+            rows=res["rows"],
+            num_grasps=sum(r["num_grasps"] for r in res["rows"]),
+            min_identical_vs_c=min(same),
+            mean_identical_vs_c=sum(same) / len(same),
+        )
+    ]
 
 
 def main(argv=None):

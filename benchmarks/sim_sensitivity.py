@@ -8,7 +8,8 @@ uncapped solver). A setting that only saves time must leave them as unchanged as
 settings are against `ref`, and as a sub-micron jitter of the start pose (`jitter`, the floor set
 by the grasp's own sensitivity) leaves them.
 
-Usage: python -m benchmarks.sim_sensitivity [--variants base,it8,...] [--out FILE]
+Usage: python -m benchmarks.run -f sim_sensitivity [--variants base,it8,...] (a record per variant
+in the benchmark history), or python -m benchmarks.sim_sensitivity [--variants ...] [--out FILE].
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import time
 import jax
 import numpy as np
 
-from benchmarks.common import apply_model_options, emit
+from benchmarks.common import apply_model_options, emit, record
 from mjxgrip import config, geometry, grasp, scene
 
 VARIANTS = {
@@ -44,18 +45,19 @@ VARIANTS = {
 }
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--variants", default=",".join(VARIANTS))
-    ap.add_argument("--out", default="")
-    args = ap.parse_args(argv)
+def compare(names) -> list[dict]:
+    """One result per variant name (keys of VARIANTS), the first the reference."""
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        raise ValueError(f"unknown variants {unknown}: choose from {', '.join(VARIANTS)}")
+    results = []
     base = config.TaskSpec()
     grid, shape = grasp.grid_perturbations(base.perturb)
     uniform = np.array(grasp.sample_perturbations(jax.random.key(1), base.perturb, 600))
     perts = np.concatenate([grid, uniform]).astype(np.float32)
     centre = grasp.grid_centre(shape)
     ref = default = None
-    for name in args.variants.split(","):
+    for name in names:
         fields = {k: v for k, v in VARIANTS[name].items() if k != "jitter" and "." not in k}
         sim = dataclasses.replace(base.sim, **fields)
         task = dataclasses.replace(base, sim=sim)
@@ -93,6 +95,21 @@ def main(argv=None) -> int:
         elif default is not None and ref is not default:
             rec["aligned_same_as_base"] = (aligned == default[0]).mean(-1).tolist()
             rec["status_same_as_base"] = (status == default[1]).mean(-1).tolist()
+        results.append(rec)
+    return results
+
+
+def bench(opts) -> list[dict]:
+    """The registered benchmark (benchmarks/suite.py): a record per variant."""
+    return [record("sim_sensitivity", **r) for r in compare(opts.variants or list(VARIANTS))]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--out", default="")
+    args = ap.parse_args(argv)
+    for rec in compare(args.variants.split(",")):
         emit(rec, args.out)
     return 0
 
