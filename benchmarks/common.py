@@ -18,16 +18,26 @@ _LIBS = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "warp-lang", "opencv-python-he
 
 
 def _commit() -> str:
+    """HEAD's short hash, with "-dirty" when tracked files differ from it."""
+    here = os.path.dirname(__file__)
     try:
-        return subprocess.run(
+        head = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"],
             capture_output=True,
             text=True,
             check=True,
-            cwd=os.path.dirname(__file__),
+            cwd=here,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=here,
         ).stdout.strip()
     except Exception:
         return "unknown"
+    return head + ("-dirty" if dirty else "")
 
 
 def _versions() -> dict[str, str]:
