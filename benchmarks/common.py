@@ -11,7 +11,6 @@ import subprocess
 import time
 from collections.abc import Callable
 from importlib import metadata
-from pathlib import Path
 from typing import Any
 
 _LIBS = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "warp-lang", "opencv-python-headless", "numpy")
@@ -127,31 +126,3 @@ def _jsonable(x: Any) -> Any:
     except ImportError:  # pragma: no cover
         pass
     return str(x)
-
-
-def checkpoint_history(run: Path) -> dict[str, Any]:
-    """A `mjxgrip run` folder's checkpoint history: {leaf name: array with a leading generation
-    axis}, e.g. ".unit_params" (G, pop, n), ".fitness" (G, pop), ".aux['sim_failure_rate']"."""
-    from mjxgrip import optimize  # noqa: PLC0415
-
-    header, arrays = optimize._read_checkpoint(Path(run) / "checkpoint.npz")
-    return {n: arrays[f"history_{i:03d}"] for i, n in enumerate(header["history_names"])}
-
-
-def run_folder_args(argv=None) -> tuple[Path, dict[str, Any], Any, str]:
-    """The command line of a script that reads a `mjxgrip run` folder: `RUN_DIR [--out FILE]`.
-
-    Returns:
-      (the folder, its report.json, the run's resolved TaskSpec, the --out file or "").
-    """
-    import argparse  # noqa: PLC0415
-
-    from mjxgrip import config  # noqa: PLC0415
-
-    ap = argparse.ArgumentParser()
-    ap.add_argument("run", help="a `mjxgrip run` output folder")
-    ap.add_argument("--out", default="")
-    args = ap.parse_args(argv)
-    run = Path(args.run)
-    report = json.loads((run / "report.json").read_text())
-    return run, report, config.apply_overrides(config.TaskSpec(), report["config"]), args.out

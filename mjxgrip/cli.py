@@ -7,6 +7,8 @@
                     + verdict found (exit 0) / not_found (exit 3) / ambiguous (exit 4)
   mjxgrip calibrate IMAGES... --board COLSxROWS --square-mm S [--out FILE]
   mjxgrip config    [CONFIG] [--set k=v ...]                        the resolved task as TOML
+  mjxgrip check     sim-failures|convergence|replay|iterations RUN_DIR... [--out FILE]
+                    diagnostics of a finished run's folder, one JSON line per record
 
 CONFIG is a TOML file of overrides (or a built-in preset name: default, smoke, quick, cluster);
 `--set section.key=value` overrides on top. Unknown keys are rejected. `mjxgrip config` lists
@@ -180,6 +182,69 @@ def cmd_config(args) -> int:
     return 0
 
 
+def _emit(records, out: str | None) -> None:
+    """Print each record as a JSON line, and append it to `out` (JSONL) when given."""
+    f = open(out, "a") if out else None  # noqa: SIM115 - closed below, written as records come
+    try:
+        for rec in records:
+            line = json.dumps(rec, default=str)
+            print(line, flush=True)
+            if f is not None:
+                f.write(line + "\n")
+                f.flush()
+    finally:
+        if f is not None:
+            f.close()
+
+
+def cmd_check(args) -> int:
+    from mjxgrip import diagnostics
+
+    if args.out:
+        check_writable_file(args.out, "--out")
+    if args.check == "sim-failures":
+        records = diagnostics.sim_failures(args.run)
+    elif args.check == "convergence":
+        records = diagnostics.convergence(args.run)
+    elif args.check == "replay":
+        try:
+            gens = [int(g) for g in args.gens.split(",") if g.strip()]
+        except ValueError:
+            raise InputError(f"--gens {args.gens!r} must be a comma list of integers") from None
+        records = diagnostics.replay(args.runs, gens, rounds=args.rounds, preset=args.preset)
+    else:
+        records = [diagnostics.failure_iterations(args.run, args.generation)]
+    _emit(records, args.out)
+    return 0
+
+
+_CHECKS = {
+    "sim-failures": "where the run's simulation failures come from (C MuJoCo, finer time steps)",
+    "convergence": "are the initial and final answers converged in the time step? (C MuJoCo)",
+    "replay": "evaluate chosen generations of finished runs again: time and same fitness",
+    "iterations": "which rollouts set MuJoCo Warp's solver iterations (needs Warp)",
+}
+
+
+def _add_check(sub) -> None:
+    ch = sub.add_parser("check", help="diagnostics of a finished `mjxgrip run` folder")
+    kinds = ch.add_subparsers(dest="check", required=True, metavar="CHECK")
+    for name, text in _CHECKS.items():
+        k = kinds.add_parser(name, help=text, description=text)
+        if name == "replay":
+            k.add_argument("runs", nargs="+", metavar="RUN_DIR", help="finished runs of one task")
+            k.add_argument("--gens", default="2,5,10,15,20,25,29", help="0-based generations")
+            k.add_argument("--rounds", type=int, default=2)
+            k.add_argument("--preset", default=None, help="the runs' preset (default: default)")
+        else:
+            k.add_argument("run", metavar="RUN_DIR", help="a `mjxgrip run` output folder")
+        if name == "iterations":
+            k.add_argument("--generation", type=int, default=None, help="default: the worst")
+        k.add_argument("--out", default=None, help="also append the records to this JSONL file")
+        _add_verbose(k, argparse.SUPPRESS)
+        k.set_defaults(fn=cmd_check)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mjxgrip", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -218,6 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_config(cfg)
     cfg.set_defaults(fn=cmd_config)
+    _add_check(sub)
     return p
 
 
