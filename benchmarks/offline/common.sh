@@ -26,12 +26,25 @@ setup() {
   python3 -c "import mujoco, mujoco.mjx, warp, evosax, trimesh, mjxgrip; print('setup ok', mujoco.__version__, warp.__version__)" || return 1
   touch /tmp/setup.ok; echo "setup done at $(el) s"
 }
-# bench TAG LIMIT: the default task's workflow benchmark, log and records under $OUT
+# bench TAG LIMIT [FLAGS...]: the default task's workflow benchmark, log and records under $OUT;
+# FLAGS are benchmarks.run's (e.g. --generations 1, --stacks FILE). A tree from before the
+# runner had flags (no benchmarks/suite.py, e.g. an old baseline) gets them as its environment
+# knobs (MJXGRIP_BENCH_GENERATIONS, _STACKS, _REPORT) instead.
 bench() {
-  local tag=$1 lim=$2
+  local tag=$1 lim=$2; shift 2
   echo "== $tag (limit ${lim} s) at $(el) s, $(date -u +%H:%M:%S)"
-  MJXGRIP_BENCH_REPORT=$OUT/${tag}_report timeout -k 5 "$lim" python3 -u -m benchmarks.run \
-    -f workflow_default --size full --out "$OUT/$tag.jsonl" > "$OUT/$tag.log" 2>&1
+  local cmd=(python3 -u -m benchmarks.run -f workflow_default --size full --out "$OUT/$tag.jsonl")
+  if [ -f benchmarks/suite.py ]; then
+    timeout -k 5 "$lim" "${cmd[@]}" --keep-report "$OUT/${tag}_report" "$@" \
+      > "$OUT/$tag.log" 2>&1
+  else
+    local gens="" stacks=""
+    while [ $# -gt 0 ]; do
+      case $1 in --generations) gens=$2 ;; --stacks) stacks=$2 ;; esac; shift 2
+    done
+    MJXGRIP_BENCH_REPORT=$OUT/${tag}_report MJXGRIP_BENCH_GENERATIONS=$gens \
+      MJXGRIP_BENCH_STACKS=$stacks timeout -k 5 "$lim" "${cmd[@]}" > "$OUT/$tag.log" 2>&1
+  fi
   local rc=$?
   echo "rc=$rc at $(el) s"
   grep -E "wall|total|generation 1 |answer|YES|NO" "$OUT/$tag.log" | tail -6

@@ -2,11 +2,11 @@
 # then repeat runs (every cache warm) of a baseline tree and of this tree, in the order SEQ
 # gives (by default PAIRS pairs, the baseline's run first). BASE: a folder with another
 # version's mjxgrip/, configs/, kernels/ and benchmark files (README.md says how to make it).
-# STACKS=1: sample the main thread (MJXGRIP_BENCH_STACKS) in this tree's run newFIRST.
+# STACKS=1: sample the main thread (--stacks) in this tree's run newFIRST.
 # The GPU's clocks, power, temperature and throttle reasons are logged every second
 # (clocks_*.csv). Each run's checkpoint and JSON reports are kept (RUN_kept/, and in /tmp/rep/RUN
 # for a later call on the same machine); REPLAY="new1 new2": then replay those runs'
-# generations (`benchmarks.replay_generations`, GENS, ROUNDS) in the time left.
+# generations (`mjxgrip check replay`, GENS, ROUNDS) in the time left.
 # Everything comes back in one file, runs.tgz.
 source benchmarks/offline/common.sh
 git log --oneline -1 2>/dev/null
@@ -25,7 +25,7 @@ keep() {
   cp "$d"/checkpoint.npz "$d"/*.json "$OUT/${1}_kept/" 2>/dev/null
 }
 if [ ! -f /tmp/warm.ok ]; then
-  MJXGRIP_BENCH_GENERATIONS=1 bench warm1 "${WLIM1:-220}" && touch /tmp/warm.ok
+  bench warm1 "${WLIM1:-220}" --generations 1 && touch /tmp/warm.ok
 fi
 base_bench() {
   ( cd "$BASE" || exit 1
@@ -44,7 +44,7 @@ for tag in $SEQ; do
     *)
       [ "$left" -gt 190 ] || break
       if [ "${STACKS:-0}" = 1 ] && [ "$tag" = "new$FIRST" ]; then
-        MJXGRIP_BENCH_STACKS=$OUT/stacks_$tag.txt bench "$tag" "$left"
+        bench "$tag" "$left" --stacks "$OUT/stacks_$tag.txt"
       else
         bench "$tag" "$left"
       fi ;;
@@ -55,7 +55,7 @@ if [ -n "${REPLAY:-}" ]; then
   left=$(left_of "$TOTAL")
   echo "== replay of ${REPLAY} (limit ${left} s) at $(el) s"
   dirs=$(for t in $REPLAY; do printf '/tmp/rep/%s ' "$t"; done)
-  timeout -k 5 "$left" python3 -u -m benchmarks.replay_generations $dirs \
+  timeout -k 5 "$left" python3 -u -m mjxgrip.cli check replay $dirs \
     --gens "${GENS:-2,5,10,15,20,25,29}" --rounds "${ROUNDS:-1}" --out "$OUT/replay.jsonl" \
     > "$OUT/replay.log" 2>&1
   echo "replay rc=$? at $(el) s"; tail -5 "$OUT/replay.log"

@@ -3,7 +3,7 @@ source benchmarks/offline/common.sh
 git log --oneline -1 2>/dev/null
 setup || exit 1
 TOTAL=${TOTAL:-560}; WLIM1=${WLIM1:-220}
-MJXGRIP_BENCH_GENERATIONS=1 bench warm1 "$WLIM1"
+bench warm1 "$WLIM1" --generations 1
 left=$(left_of "$TOTAL")
 [ "$left" -gt 150 ] && bench repeat "$left"
 echo "call done at $(el) s"

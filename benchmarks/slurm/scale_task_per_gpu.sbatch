@@ -9,10 +9,9 @@
 #SBATCH --gpus-per-task=1
 #SBATCH --cpus-per-task=4
 #SBATCH --time=00:40:00
-#SBATCH --output=benchmarks/results/slurm-%x-%j.out
+#SBATCH --output=slurm-%x-%j.out
 set -euo pipefail
-mkdir -p benchmarks/results
 # source /path/to/venv/bin/activate
 SIZE=${SIZE:-full}
 srun python -m benchmarks.run -f '^grasp_scale$' --size "$SIZE" \
-  --out "benchmarks/results/grasp_scale_${SLURM_JOB_ID}.jsonl"
+  ${OUT:+--out "$OUT"} "$@"  # default: ~/.cache/mjxgrip/bench/history.jsonl
