@@ -86,11 +86,16 @@ def _benchmark(rec: dict) -> str:
 
 
 def _card(rec: dict) -> str:
+    """The device kind and count; for a C MuJoCo record the host's CPU cores (and its card)."""
     dev = rec.get("device")
     if not isinstance(dev, dict):
         return str(dev or "")
     kind, count = dev.get("device_kind", ""), dev.get("device_count", 1)
-    return f"{kind} x{count}" if count and count > 1 else str(kind)
+    card = f"{kind} x{count}" if count and count > 1 else str(kind)
+    if rec.get("engine") == "c-mujoco":
+        cores = f"{rec.get('threads') or dev.get('cpu_count')} CPU threads"
+        return cores if kind == "cpu" else f"{cores} ({card} host)"
+    return card
 
 
 def _variant(rec: dict) -> str:

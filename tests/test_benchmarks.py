@@ -105,9 +105,18 @@ def test_results_page_keeps_the_latest_record_per_benchmark_and_card(tmp_path):
         best_fitness=4.4,
         nan_count=0,
     )
+    c = _rec(
+        "grasp_c",
+        "2026-12-20T08:00:00+00:00",
+        "bbb2222",
+        engine="c-mujoco",
+        threads=16,
+        batch=4096,
+        rollouts_per_s=5000.0,
+    )
     hist = tmp_path / "history.jsonl"
     # the newest ratio first in the file: the time decides, not the order
-    lines = [new_ratio, mjx, old_ratio, cpu_scan]
+    lines = [new_ratio, mjx, old_ratio, cpu_scan, c]
     hist.write_text("".join(json.dumps(r) + "\n" for r in lines))
     out = tmp_path / "RESULTS.md"
     assert results_page.main(["--history", str(hist), "--out", str(out)]) == 0
@@ -128,10 +137,14 @@ def test_results_page_keeps_the_latest_record_per_benchmark_and_card(tmp_path):
     scan = rows[("optimize_scan", "optimize_scan")]
     assert scan["card"] == "cpu" and scan["size"] == "tiny"
     assert scan["quality"] == "best_fitness=4.4, nan_count=0"
+    # C MuJoCo runs on the host's cores, not on the card
+    assert rows[("grasp_c", "grasp_c (batch=4096)")]["card"] == (
+        "16 CPU threads (NVIDIA H100 80GB HBM3 host)"
+    )
     # every other benchmark of the suite has its row, saying it has no record
-    assert rows[("grasp_c", results_page.NO_RECORD)]["commit"] == ""
+    assert rows[("grasp_scale", results_page.NO_RECORD)]["commit"] == ""
     assert {c[0] for c in cells} == {b.name for b in suite.BENCHMARKS}
-    assert len(cells) == len(suite.BENCHMARKS) - 2 + 3
+    assert len(cells) == len(suite.BENCHMARKS) - 3 + 4
 
 
 def test_results_page_names_a_bad_line(tmp_path):
