@@ -823,12 +823,38 @@ def symmetry_report(task: TaskSpec, part: geometry.Part) -> dict[str, Any]:
     return out
 
 
+def _align_pictures(task, sc, params, perts, outc, centre: int, out: Path) -> dict[str, Any]:
+    """`render.design_pictures` of the nominal grasp, the worst aligned grasp and the most
+    frequent failure over the grid (and a GIF of the nominal rollout). Without an OpenGL context
+    (headless without `MUJOCO_GL=egl`) the pictures are skipped with a warning: the report's
+    numbers do not depend on them."""
+    from mjxgrip import render
+
+    picked = render.pick_grasps(
+        task,
+        perts,
+        np.asarray(outc.status)[0],
+        np.asarray(outc.aligned)[0],
+        np.asarray(outc.error)[0],
+        np.asarray(outc.tilt_rad)[0],
+        centre,
+    )
+    try:
+        return render.design_pictures(sc, task, params, picked, out)
+    except Exception as e:  # noqa: BLE001 - mujoco.Renderer raises plain Exceptions without GL
+        msg = f"grasp pictures skipped: MuJoCo could not render ({type(e).__name__}: {e})"
+        warnings.warn(msg + "; set MUJOCO_GL=egl (or osmesa) headless", UserWarning, stacklevel=3)
+        return {"skipped": msg, **picked}
+
+
 def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) -> dict[str, Any]:
     """`mjxgrip align`: the alignment capability of the task's finger over the perturbation grid.
 
     Writes into `out_dir`: `outcome_map.png` (fraction aligned over dx x dtheta with the
     capability box, outcome classes at dx = 0), `outcomes.csv` (every grid grasp),
-    `metrics.json` (all metrics and the resolved config), `finger.stl` (mm). With
+    `metrics.json` (all metrics and the resolved config), `finger.stl` (mm), `grasp_nominal.png`,
+    `grasp_worst_aligned.png`, `grasp_failure.png` (the end of the close and of the hold from two
+    views, `mjxgrip.render`; those that exist) and `grasp_nominal.gif` (the rollout). With
     `finger.kind = "imprint"` the two fingers differ: `finger_left.stl` and `finger_right.stl`
     (mm, each in its finger frame) replace `finger.stl`, and metrics.json gains an "imprint"
     block (pieces, volumes, decomposition deviations per finger).
@@ -948,6 +974,7 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
     }
     if imprint:
         metrics["finger"], metrics["imprint"] = scene_lib.imprint_metrics(task, fingers)
+    metrics["pictures"] = _align_pictures(task, sc, params, perts, outc, centre, out)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     err = np.asarray(outc.error)[0]
     tilt = np.asarray(outc.tilt_rad)[0]
@@ -985,3 +1012,102 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
     else:
         geometry.export_finger_stl(params, task.finger.cut, out / "finger.stl", units="mm")
     return metrics
+
+
+def load_run_folder(run_dir: str | Path) -> tuple[TaskSpec, str]:
+    """The task of an `mjxgrip align` folder (its metrics.json "config") or of an `mjxgrip run`
+    folder (its final_design.toml: the run's task with the chosen design), and which file it
+    came from.
+
+    Raises:
+      InputError: not a folder, or neither file there, or a file that does not parse.
+    """
+    from mjxgrip.config import InputError, apply_overrides, load_task
+
+    folder = Path(run_dir)
+    if not folder.is_dir():
+        raise InputError(f"{str(folder)!r} is not a folder (an `mjxgrip align` or `run` output)")
+    metrics, design = folder / "metrics.json", folder / "final_design.toml"
+    if metrics.is_file():
+        try:
+            config = json.loads(metrics.read_text(encoding="utf-8"))["config"]
+        except (ValueError, KeyError, TypeError) as e:
+            raise InputError(
+                f"{metrics} holds no readable 'config' ({type(e).__name__}: {e})"
+            ) from None
+        return apply_overrides(TaskSpec(), config), str(metrics)
+    if design.is_file():
+        return load_task(design), str(design)
+    raise InputError(
+        f"{str(folder)!r} holds neither metrics.json (`mjxgrip align`) nor final_design.toml "
+        "(`mjxgrip run`)"
+    )
+
+
+def show_report(
+    run_dir: str | Path,
+    perturbation: Any = (0.0, 0.0, 0.0),
+    out_dir: str | Path | None = None,
+    **kw: Any,
+) -> dict[str, Any]:
+    """`mjxgrip show`: render one grasp of the finger of an align or run folder.
+
+    Simulates the nominal grasp and `perturbation` (C MuJoCo, for the outcome), then renders the
+    perturbed one (`render.grasp_pictures`: `grasp_<dx>_<dy>_<dtheta>.png` and `.gif`).
+
+    Args:
+      run_dir: an `mjxgrip align` or `mjxgrip run` folder (`load_run_folder`).
+      perturbation: (3,) [dx_m, dy_m, dtheta_rad].
+      out_dir: where the pictures go (default `run_dir/show`).
+      **kw: passed to `render.grasp_pictures` (width, height, gif_frames, ...).
+
+    Returns:
+      {"task_from", "outcome", "error", "png", "gif", "perturbation"}.
+    """
+    from mjxgrip import render
+    from mjxgrip.files import check_writable_dir
+
+    task, source = load_run_folder(run_dir)
+    pert = render._check_perturbation(perturbation)
+    out = check_writable_dir(Path(run_dir) / "show" if out_dir is None else out_dir, "--out")
+    part = task_part(task.part)
+    if task.finger.kind == "imprint":
+        sc, _ = scene_lib.build_imprint_scene(task, part)
+    else:
+        sc = scene_lib.build_scene(task, part)
+    params = geometry.FingerParams.from_spec(task.finger)
+    batch = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], params)
+    perts = np.stack([np.zeros(3), pert])
+    snaps = grasp.simulate_c(sc, task, batch, perts, num_threads=task.engine.num_threads)
+    outc = grasp.classify_host(sc, task, snaps, batch.stroke, nominal=0)
+    status = int(np.asarray(outc.status)[0, 1])
+    aligned = bool(np.asarray(outc.aligned)[0, 1])
+    outcome = "aligned" if aligned else grasp.Status(status).name.lower()
+    if outcome == "success":
+        outcome = "misaligned"
+    err = np.asarray(outc.error)[0, 1]
+    dx_mm, dy_mm, dt_deg = pert[0] * 1e3, pert[1] * 1e3, math.degrees(pert[2])
+    stem = f"grasp_{dx_mm:+.2f}mm_{dy_mm:+.2f}mm_{dt_deg:+.2f}deg"
+    res = render.grasp_pictures(
+        sc,
+        task,
+        params,
+        pert,
+        out,
+        stem,
+        title=f"{outcome}: in-hand error x {err[0] * 1e3:+.2f} mm, y {err[1] * 1e3:+.2f} mm, "
+        f"theta {math.degrees(err[2]):+.2f} deg",
+        gif=True,
+        **kw,
+    )
+    return {
+        "task_from": source,
+        "outcome": outcome,
+        "error": {
+            "x_mm": float(err[0]) * 1e3,
+            "y_mm": float(err[1]) * 1e3,
+            "theta_deg": math.degrees(float(err[2])),
+        },
+        "out": str(out),
+        **res,
+    }

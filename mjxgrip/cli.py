@@ -7,6 +7,8 @@
                     + verdict found (exit 0) / not_found (exit 3) / ambiguous (exit 4)
   mjxgrip calibrate IMAGES... --board COLSxROWS --square-mm S [--out FILE]
   mjxgrip config    [CONFIG] [--set k=v ...]                        the resolved task as TOML
+  mjxgrip show      RUN_DIR [--pert DX,DY,DTHETA] [--out DIR]       picture + clip of one grasp
+                    of an align folder (metrics.json) or a run folder (final_design.toml)
 
 CONFIG is a TOML file of overrides (or a built-in preset name: default, smoke, quick, cluster);
 `--set section.key=value` overrides on top. Unknown keys are rejected. `mjxgrip config` lists
@@ -173,6 +175,35 @@ def cmd_run(args) -> int:
     return 0
 
 
+def parse_perturbation(text: str) -> tuple[float, float, float]:
+    """`--pert DX,DY,DTHETA` (mm, mm, deg) -> (dx_m, dy_m, dtheta_rad)."""
+    import math
+
+    parts = [t.strip() for t in text.split(",")]
+    try:
+        dx, dy, dt = (float(t) for t in parts)
+    except ValueError:
+        raise InputError(
+            f"--pert {text!r} must be three numbers DX,DY,DTHETA (mm, mm, deg), e.g. 1.5,0,-4"
+        ) from None
+    if not all(math.isfinite(v) for v in (dx, dy, dt)):
+        raise InputError(f"--pert {text!r}: the numbers must be finite")
+    return dx * 1e-3, dy * 1e-3, math.radians(dt)
+
+
+def cmd_show(args) -> int:
+    from mjxgrip.api import show_report
+
+    pert = parse_perturbation(args.pert)
+    if not Path(args.run_dir).is_dir():
+        raise InputError(f"RUN_DIR {args.run_dir!r} is not a folder")
+    if args.out is not None:
+        check_writable_dir(args.out, "--out")
+    res = show_report(args.run_dir, pert, args.out)
+    print(json.dumps(res, indent=2))
+    return 0
+
+
 def cmd_config(args) -> int:
     from mjxgrip.configdoc import task_to_toml
 
@@ -213,6 +244,20 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", default="camera.toml", help="TOML file for the [vision] keys")
     _add_verbose(c, argparse.SUPPRESS)
     c.set_defaults(fn=cmd_calibrate)
+    sh = sub.add_parser(
+        "show",
+        help="render one grasp (pictures and a GIF) of an align or run folder's finger",
+    )
+    sh.add_argument("run_dir", help="an `mjxgrip align` or `mjxgrip run` output folder")
+    sh.add_argument(
+        "--pert",
+        default="0,0,0",
+        metavar="DX,DY,DTHETA",
+        help="the part's displacement: mm, mm, deg (default 0,0,0: the nominal grasp)",
+    )
+    sh.add_argument("--out", default=None, help="output folder (default RUN_DIR/show)")
+    _add_verbose(sh, argparse.SUPPRESS)
+    sh.set_defaults(fn=cmd_show)
     cfg = sub.add_parser(
         "config", help="print the resolved task as TOML: every key with unit, range and meaning"
     )
@@ -312,6 +357,8 @@ def main(argv=None, *, exit_after_interrupt_s: float | None = None) -> int:
         not stopped within this many seconds (the console script: 2 s); None = wait for it.
     """
     args = build_parser().parse_args(argv)
+    # headless rendering (mjxgrip.render): EGL needs no display; set before MuJoCo is imported
+    os.environ.setdefault("MUJOCO_GL", "egl")
     watch = _SigintWatch(exit_after_interrupt_s, lambda: interrupted_message(args.command, args))
     try:
         with watch:

@@ -11,6 +11,8 @@ if os.environ.get("MJXGRIP_TEST_GPU") != "1":
 # Tests compute every task's vision state (no on-disk cache from earlier runs); the cache's
 # own tests point MJXGRIP_CACHE_DIR at a temporary folder.
 os.environ["MJXGRIP_CACHE_DIR"] = "off"
+# headless rendering (mjxgrip.render), as the `mjxgrip` command sets it: before MuJoCo's import
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest  # noqa: E402
 
