@@ -8,9 +8,10 @@
    final design is picked from the run's best candidates on fresh vision-error draws
    (`reselect`), and "can compensate?" is answered for it on those draws and generation 0's.
 4. Write a report folder: report.json (everything, including the resolved config),
-   optimization.json + checkpoint.npz (resumable), finger_optimized.stl, fig1_overlay.png (vision
-   error cloud on the alignment map), fig3_quantization.png, convergence.png, pareto.png and
-   summary.txt.
+   optimization.json + checkpoint.npz (resumable), final_design.toml (the chosen design, loadable
+   by align and run), finger.png and finger_optimized_mm.stl (`mjxgrip.export`),
+   fig1_overlay.png (vision error cloud on the alignment map), fig3_quantization.png,
+   convergence.png, pareto.png and summary.txt.
 
 The search space is the unit cube over `optimize.finger_params` (mapped linearly onto
 `optimize.finger_ranges`, by default `geometry.PARAM_BOUNDS`) plus the rotation step (onto
@@ -35,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxgrip import api, geometry, grasp, optimize, parallel
+from mjxgrip import api, export, geometry, grasp, optimize, parallel
 from mjxgrip.config import (
     ConfigError,
     InputError,
@@ -814,15 +815,12 @@ def _run(
         chosen = {k: v for k, v in chosen.items() if k != "unit"}
     can_final = final_rate >= target
 
-    fig1 = fig3 = None
+    fig1 = fig3 = design_files = None
     if fig_inputs is not None:  # process 0 writes the files
         (vis, outcomes), fig3 = fig_inputs
-        with _timed(stage_s, "stl"):
-            geometry.export_finger_stl(
-                best.finger._replace(**{k: v[0] for k, v in best.finger._asdict().items()}),
-                task.finger.cut,
-                out / "finger_optimized.stl",
-                units="mm",
+        with _timed(stage_s, "stl"):  # final_design.toml, finger.png, the STL (mm)
+            design_files = export.write_design_files(
+                out, task, init.finger, best.finger, final_design["theta_step_deg"]
             )
         with _timed(stage_s, "plots"):
             fig1 = _fig1(
@@ -907,6 +905,7 @@ def _run(
         },
         "fig1": fig1,
         "fig3_quantization": fig3,
+        "design_files": design_files,
         "optimization": {
             "json": res.paths.get("json"),
             "generations": len(res.history),

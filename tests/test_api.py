@@ -259,7 +259,9 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     for f in (
         "report.json",
         "summary.txt",
-        "finger_optimized.stl",
+        "finger_optimized_mm.stl",
+        "finger.png",
+        "final_design.toml",
         "fig1_overlay.png",
         "fig3_quantization.png",
         "convergence.png",
@@ -267,6 +269,12 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     ):
         assert (tmp_path / f).stat().st_size > 0, f
     assert "can compensate: NO" in (tmp_path / "summary.txt").read_text()
+    # the design travels: final_design.toml loads as the run's task with the final design
+    final = config.load_task(tmp_path / "final_design.toml")
+    want = {k: v for k, v in rep["final"]["design"].items() if k != "theta_step_deg"}
+    assert dataclasses.asdict(final.finger) == {**dataclasses.asdict(t.finger), **want}
+    assert final.vision.theta_step_deg == rep["final"]["design"]["theta_step_deg"]
+    assert (final.perturb, final.sim) == (t.perturb, t.sim)
     # the optimization's simulation failures are accounted for
     sf = rep["sim_failures"]
     assert sf["rollouts"] == 3 * 6 * workflow.num_grasps(t)
