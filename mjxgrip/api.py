@@ -717,18 +717,20 @@ def compensation_draws(keys: jax.Array, design: Design, *, task: TaskSpec) -> di
 # mjxgrip align
 
 
-def _plot_outcome_map(path: Path, aligned, status, grid_shape, spec, box, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def outcome_map_figure(aligned, status, grid_shape, spec, box, title: str):
+    """`mjxgrip align`'s outcome map as a matplotlib Figure (object API): the fraction aligned
+    over dx x dtheta with the capability box, and the outcome classes at dx = 0."""
+    import matplotlib.colors
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Rectangle
 
     xs, ys, ts = grasp.grid_axes(spec)
     a = np.asarray(aligned, float).reshape(grid_shape)
     st = np.asarray(status).reshape(grid_shape)
     frac = a.mean(axis=1)  # over y: (nx, nt)
     fail = (st == grasp.Status.SIM_FAILURE).mean(axis=1)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig = Figure(figsize=(11, 4.2))
+    axes = fig.subplots(1, 2)
     ext = [math.degrees(ts[0]), math.degrees(ts[-1]), xs[0] * 1e3, xs[-1] * 1e3]
     dt = math.degrees(ts[1] - ts[0]) / 2 if len(ts) > 1 else 0.5
     dx = (xs[1] - xs[0]) * 1e3 / 2 if len(xs) > 1 else 0.5
@@ -738,7 +740,7 @@ def _plot_outcome_map(path: Path, aligned, status, grid_shape, spec, box, title:
     )
     hx, hy, ht = (float(v) for v in box)
     axes[0].add_patch(
-        plt.Rectangle(
+        Rectangle(
             (-math.degrees(ht), -hx * 1e3),
             2 * math.degrees(ht),
             2 * hx * 1e3,
@@ -752,7 +754,7 @@ def _plot_outcome_map(path: Path, aligned, status, grid_shape, spec, box, title:
     axes[0].set_ylabel("perturbation dx (closing axis) [mm]")
     axes[0].set_title("fraction aligned (over dy)")
     axes[0].legend(loc="upper right", fontsize=8)
-    fig.colorbar(im, ax=axes[0])
+    fig.colorbar(im, ax=axes[0], label="fraction aligned")
     mid = grid_shape[0] // 2
     cls = st[mid]  # (ny, nt) at dx = 0
     # one colour per grasp.Status, in its order (SUCCESS: success but misaligned)
@@ -786,13 +788,16 @@ def _plot_outcome_map(path: Path, aligned, status, grid_shape, spec, box, title:
     names = ["aligned", "success, misaligned"] + [
         s.name.lower().replace("_", " ") for s in list(grasp.Status)[1:]
     ]
-    handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in cmap2.colors]
+    handles = [Rectangle((0, 0), 1, 1, color=c) for c in cmap2.colors]
     axes[1].legend(handles, names, fontsize=7, loc="upper right")
     axes[1].set_title("outcome at dx = 0")
     fig.suptitle(title + (f"   (sim failures {fail.mean():.1%})" if fail.any() else ""))
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return fig
+
+
+def _plot_outcome_map(path: Path, aligned, status, grid_shape, spec, box, title: str) -> None:
+    outcome_map_figure(aligned, status, grid_shape, spec, box, title).savefig(path, dpi=120)
 
 
 _in_hand_host = host_jit(grasp._in_hand, static_argnums=(0, 1))  # [x, y, yaw, z - hand z]

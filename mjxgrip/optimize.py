@@ -958,6 +958,12 @@ def _write_plots(plots: dict[Path, Callable[[], bytes]]) -> None:
 
 
 def _plot_convergence(history, population: int) -> bytes:
+    return _png_bytes(convergence_figure(history, population))
+
+
+def convergence_figure(history, population: int):
+    """The CMA-ES convergence plot (a matplotlib Figure): best so far, generation best and
+    median against the objective evaluations, and sigma on a second axis."""
     from matplotlib.figure import Figure
 
     evals = np.array([(int(r.generation) + 1) * population for r in history])
@@ -988,10 +994,16 @@ def _plot_convergence(history, population: int) -> bytes:
     ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], loc="upper right", fontsize=8)
     ax.set_title("CMA-ES convergence")
     fig.tight_layout()
-    return _png_bytes(fig)
+    return fig
 
 
 def _plot_pareto(points: dict[str, np.ndarray]) -> bytes:
+    return _png_bytes(pareto_figure(points))
+
+
+def pareto_figure(points: dict[str, np.ndarray]):
+    """Vision runtime against the compensation margin of every evaluated design, with the
+    Pareto front (a matplotlib Figure; `points` from `pareto_front`)."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(6.0, 4.2))
@@ -1009,7 +1021,7 @@ def _plot_pareto(points: dict[str, np.ndarray]) -> bytes:
     ax.legend(fontsize=8)
     ax.set_title("Vision runtime vs compensation margin")
     fig.tight_layout()
-    return _png_bytes(fig)
+    return fig
 
 
 def _compile_ahead(pool: ThreadPoolExecutor, fn: Any, args: tuple) -> Future | None:

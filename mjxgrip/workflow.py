@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxgrip import api, export, geometry, grasp, optimize, parallel
+from mjxgrip import api, export, figures, geometry, grasp, optimize, parallel
 from mjxgrip.config import (
     ConfigError,
     InputError,
@@ -424,49 +424,13 @@ def _fig1_data(task: TaskSpec, table: Any, design: api.Design, key_data: np.ndar
 
 def _fig1(path: Path, task: TaskSpec, vis: np.ndarray, out: grasp.Outcomes, title: str) -> dict:
     """Fig. 1 style: the vision error cloud (as grasp perturbations, `_fig1_data`) on the
-    alignment map at dx = 0."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    alignment map at dx = 0 (`figures.fig1_figure`)."""
     _, ys, ts = grasp.grid_axes(task.perturb)
     g = len(ys) * len(ts)
-    al = out.aligned[:g].reshape(len(ys), len(ts))  # the plane at dx = 0
-    fig, ax = plt.subplots(figsize=(7, 5))
-    dy = (ys[1] - ys[0]) * 1e3 / 2 if len(ys) > 1 else 0.5
-    dt = math.degrees(ts[1] - ts[0]) / 2 if len(ts) > 1 else 0.5
-    ax.imshow(
-        al.astype(float),
-        origin="lower",
-        aspect="auto",
-        cmap="Blues",
-        vmin=0,
-        vmax=1.4,
-        extent=[
-            math.degrees(ts[0]) - dt,
-            math.degrees(ts[-1]) + dt,
-            ys[0] * 1e3 - dy,
-            ys[-1] * 1e3 + dy,
-        ],
-    )
-    va = out.aligned[g:]
-    ax.scatter(
-        np.degrees(vis[:, 2]),
-        vis[:, 1] * 1e3,
-        s=6,
-        c=np.where(va, "tab:red", "black"),
-        alpha=0.6,
-        label="vision errors as grasp perturbations (black: not aligned; C MuJoCo rollouts)",
-    )
-    ax.set_xlabel("dtheta [deg]")
-    ax.set_ylabel("dy [mm]")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
+    plane = out.aligned[:g].reshape(len(ys), len(ts))  # the plane at dx = 0
+    fig, info = figures.fig1_figure(ys, ts, plane, vis, out.aligned[g:], title)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return {"compensation_rate_plotted": float(va.mean())}
+    return info
 
 
 def _fig3_stats(table: Any, runtime_model: Any, steps: jax.Array) -> tuple[Any, ...]:
@@ -500,53 +464,19 @@ def _fig3_rows(task: TaskSpec, table: Any, runtime_model: Any) -> list[dict]:
     return rows
 
 
-def _num_templates(step_rad: jax.Array, range_rad: float) -> jax.Array:
-    """`vision.num_templates_for_step`, for `_num_templates_host` (Fig. 3 in a figure thread)."""
-    from mjxgrip import vision
-
-    return vision.num_templates_for_step(step_rad, range_rad)
-
-
-_num_templates_host = parallel.host_jit(_num_templates, static_argnums=1)
-
-
 def _fig3(path: Path, task: TaskSpec, rows: list[dict], chosen_deg: list[tuple[str, float]]):
-    """The paper's Fig. 3 from `_fig3_rows`: runtime and angle-error std vs quantization, with
-    the `(label, step in degrees)` designs marked."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """The paper's Fig. 3 from `_fig3_rows` (`figures.fig3_figure`): runtime and angle-error std
+    vs quantization, with the `(label, step in degrees)` designs marked."""
     ctx = api.task_context(task)
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    ax.plot(
-        [r["num_templates"] for r in rows],
-        [r["runtime_ms"] for r in rows],
-        "o-",
-        color="tab:blue",
-        label=f"runtime ({ctx.runtime_model.label or 'model'})",
+    fig = figures.fig3_figure(
+        [r["theta_step_deg"] for r in rows],
+        [(f"runtime ({ctx.runtime_model.label or 'model'})", [r["runtime_ms"] for r in rows])],
+        [("angle error std", [r["angle_std_deg"] for r in rows])],
+        title="vision: runtime and angle error against the rotation quantization",
+        marks=chosen_deg,
+        gross_rate=[r["gross_rate"] for r in rows],
     )
-    ax.set_xscale("log")
-    ax.set_xlabel("templates N (rotation range / step)")
-    ax.set_ylabel("runtime per pick [ms]", color="tab:blue")
-    ax2 = ax.twinx()
-    ax2.plot(
-        [r["num_templates"] for r in rows],
-        [r["angle_std_deg"] for r in rows],
-        "s-",
-        color="tab:red",
-        label="angle error std",
-    )
-    ax2.set_ylabel("angle error std [deg]", color="tab:red")
-    for label, deg in chosen_deg:
-        n = float(_num_templates_host(np.float32(math.radians(deg)), ctx.table.range_rad))
-        ax.axvline(n, ls="--", color="gray")
-        ax.text(n, ax.get_ylim()[1], f" {label}: {deg:.2f} deg", rotation=90, va="top", fontsize=7)
-    ax.set_title("vision: runtime and angle error against the rotation quantization")
-    fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def _fig3_when_ready(out: Path, task: TaskSpec, pending: Future, steps: list[tuple[str, float]]):

@@ -229,68 +229,31 @@ def draw_detections(
 
 
 def _fig3(path: Path, rows: list[dict], runtime: dict) -> None:
-    import matplotlib
+    """`mjxgrip vision`'s Fig. 3 (`figures.fig3_figure`, the one implementation `run` uses too)."""
+    from mjxgrip import figures
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    steps = [r["step_deg"] for r in rows]
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
-    ax.set_xlabel("rotation quantization [deg]")
-    ax.set_ylabel("runtime per image [ms]")
+    series = []
     if "jax_s" in runtime:
-        ax.plot(
-            steps,
-            [1e3 * t for t in runtime["jax_s"]],
-            "o-",
-            color="tab:blue",
-            label=f"runtime JAX ({runtime['device']})",
-        )
+        series.append((f"runtime JAX ({runtime['device']})", [1e3 * t for t in runtime["jax_s"]]))
     if "opencv_s" in runtime:
-        ax.plot(
-            steps,
-            [1e3 * t for t in runtime["opencv_s"]],
-            "s--",
-            color="tab:cyan",
-            label=f"runtime OpenCV ({runtime['cpu_count']} threads)",
-        )
-    ax.set_yscale("log")
-    ax2 = ax.twinx()
-    ax2.set_ylabel("std of angle error [deg]")
-    ax2.plot(
-        steps,
-        [r["std_theta_deg"] for r in rows],
-        "^-",
-        color="tab:red",
-        label="angle-error std (refined)",
-    )
-    ax2.plot(
-        steps,
-        [r["std_theta_template_deg"] for r in rows],
-        "v:",
-        color="tab:orange",
-        label="angle-error std (template angle)",
-    )
-    ax2.plot(
-        steps, [s / math.sqrt(12) for s in steps], "-", color="0.6", lw=0.8, label="step / sqrt(12)"
-    )
-    for r in rows:  # gross failures are excluded from the stds: show their rate beside them
-        if r["gross_rate"] > 0:
-            ax2.annotate(
-                f"{100 * r['gross_rate']:.1f}% gross",
-                (r["step_deg"], r["std_theta_deg"]),
-                textcoords="offset points",
-                xytext=(4, -10),
-                fontsize=6,
-                color="tab:red",
+        series.append(
+            (
+                f"runtime OpenCV ({runtime['cpu_count']} threads)",
+                [1e3 * t for t in runtime["opencv_s"]],
             )
-    h1, l1 = ax.get_legend_handles_labels()
-    h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper center")
-    ax.set_title(f"{runtime['method']} matcher: runtime and angle error vs quantization")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+        )
+    fig = figures.fig3_figure(
+        [r["step_deg"] for r in rows],
+        series,
+        [
+            ("angle-error std (refined)", [r["std_theta_deg"] for r in rows]),
+            ("angle-error std (template angle)", [r["std_theta_template_deg"] for r in rows]),
+        ],
+        title=f"{runtime['method']} matcher: runtime and angle error vs quantization",
+        gross_rate=[r["gross_rate"] for r in rows],
+        log_runtime=True,
+    )
+    fig.savefig(path, dpi=120)
 
 
 def vision_report(task: TaskSpec, out_dir: Path, *, progress: bool = True) -> dict:
