@@ -829,27 +829,12 @@ def symmetry_report(task: TaskSpec, part: geometry.Part) -> dict[str, Any]:
 
 
 def _align_pictures(task, sc, params, perts, outc, centre: int, out: Path) -> dict[str, Any]:
-    """`render.design_pictures` of the nominal grasp, the worst aligned grasp and the most
-    frequent failure over the grid (and a GIF of the nominal rollout). Without an OpenGL context
-    (headless without `MUJOCO_GL=egl`) the pictures are skipped with a warning: the report's
-    numbers do not depend on them."""
+    """`render.outcome_pictures` of the grid: the nominal grasp, the worst aligned grasp and the
+    most frequent failure (and a GIF of the nominal rollout)."""
     from mjxgrip import render
 
-    picked = render.pick_grasps(
-        task,
-        perts,
-        np.asarray(outc.status)[0],
-        np.asarray(outc.aligned)[0],
-        np.asarray(outc.error)[0],
-        np.asarray(outc.tilt_rad)[0],
-        centre,
-    )
-    try:
-        return render.design_pictures(sc, task, params, picked, out)
-    except Exception as e:  # noqa: BLE001 - mujoco.Renderer raises plain Exceptions without GL
-        msg = f"grasp pictures skipped: MuJoCo could not render ({type(e).__name__}: {e})"
-        warnings.warn(msg + "; set MUJOCO_GL=egl (or osmesa) headless", UserWarning, stacklevel=3)
-        return {"skipped": msg, **picked}
+    one = jax.tree_util.tree_map(lambda x: None if x is None else np.asarray(x)[0], outc)
+    return render.outcome_pictures(sc, task, params, perts, one, centre, out)
 
 
 def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) -> dict[str, Any]:

@@ -209,14 +209,30 @@ def write_design_files(
     theta_step_deg: float,
     *,
     note: str = "",
+    scene: Any = None,
+    grasps: tuple[np.ndarray, Any] | None = None,
 ) -> dict[str, Any]:
     """`mjxgrip run`'s design files in `out_dir`: `final_design.toml` (`design_task`),
-    `finger.png` (`finger_figure`) and `finger_optimized_mm.stl` (`write_stl`). Returns their
-    names."""
+    `finger.png` (`finger_figure`) and `finger_optimized_mm.stl` (`write_stl`); with `scene`
+    (the task's Scene) and `grasps` (Fig. 1's vision-error perturbations (N, 3) and the chosen
+    design's outcomes over the grid's plane at dx = 0 and them, `workflow._plane_outcomes`) also
+    the grasp pictures of the chosen design (`render.outcome_pictures`). Returns the names."""
     out = Path(out_dir)
     final_task = design_task(task, chosen, theta_step_deg)
     write_design_toml(out / DESIGN_FILE, final_task, note=note)
     write_stl(chosen, task.finger.cut, out / STL_FILE, units="mm")
     fig = finger_figure(initial, chosen, task.finger.cut)
     fig.savefig(out / FINGER_FIGURE, dpi=110)
-    return {"design": DESIGN_FILE, "finger_figure": FINGER_FIGURE, "stl_mm": STL_FILE}
+    res: dict[str, Any] = {
+        "design": DESIGN_FILE,
+        "finger_figure": FINGER_FIGURE,
+        "stl_mm": STL_FILE,
+    }
+    if scene is not None and grasps is not None:
+        from mjxgrip import render
+
+        perts, nominal = render.plane_perturbations(task, grasps[0])
+        res["pictures"] = render.outcome_pictures(
+            scene, final_task, _scalar(chosen), perts, grasps[1], nominal, out, label="chosen: "
+        )
+    return res

@@ -46,6 +46,8 @@ __all__ = [
     "pick_grasps",
     "grasp_pictures",
     "design_pictures",
+    "plane_perturbations",
+    "outcome_pictures",
 ]
 
 PART_RGBA = (0.95, 0.45, 0.05, 1.0)  # orange: no other geom has a red channel this far above blue
@@ -442,3 +444,45 @@ def design_pictures(
         )
         out[kind] = {**info, **res}
     return out
+
+
+def plane_perturbations(task: TaskSpec, extra: np.ndarray) -> tuple[np.ndarray, int]:
+    """The grasps of `mjxgrip run`'s Fig. 1 (`workflow._plane_outcomes`), in its order: the grid's
+    plane at the centre's dx, then `extra` (N, 3); and the index of the nominal grasp."""
+    grid, (nx, ny, nt) = grasp.grid_perturbations(task.perturb)
+    plane = grid.reshape(nx, ny * nt, 3)[nx // 2]
+    centre = grasp.grid_centre((nx, ny, nt)) - (nx // 2) * ny * nt
+    return np.concatenate([plane, np.asarray(extra, np.float32).reshape(-1, 3)]), int(centre)
+
+
+def outcome_pictures(
+    scene: scene_lib.Scene,
+    task: TaskSpec,
+    params: geometry.FingerParams,
+    perturbations: np.ndarray,
+    outcomes: grasp.Outcomes,
+    nominal: int,
+    out_dir: str | Path,
+    *,
+    label: str = "",
+) -> dict[str, Any]:
+    """`pick_grasps` over one design's `outcomes` (leading shape (P,)) and `design_pictures` of
+    them. Without an OpenGL context (headless without `MUJOCO_GL=egl`) the pictures are skipped
+    with a UserWarning, and the dict says so: a report's numbers do not depend on them."""
+    import warnings
+
+    picked = pick_grasps(
+        task,
+        perturbations,
+        np.asarray(outcomes.status),
+        np.asarray(outcomes.aligned),
+        np.asarray(outcomes.error),
+        np.asarray(outcomes.tilt_rad),
+        nominal,
+    )
+    try:
+        return design_pictures(scene, task, params, picked, out_dir, label=label)
+    except Exception as e:  # noqa: BLE001 - mujoco.Renderer raises plain Exceptions without GL
+        msg = f"grasp pictures skipped: MuJoCo could not render ({type(e).__name__}: {e})"
+        warnings.warn(msg + "; set MUJOCO_GL=egl (or osmesa) headless", UserWarning, stacklevel=2)
+        return {"skipped": msg, **picked}

@@ -748,9 +748,16 @@ def _run(
     fig1 = fig3 = design_files = None
     if fig_inputs is not None:  # process 0 writes the files
         (vis, outcomes), fig3 = fig_inputs
-        with _timed(stage_s, "stl"):  # final_design.toml, finger.png, the STL (mm)
+        # final_design.toml, finger.png, the STL (mm), the chosen design's grasp pictures
+        with _timed(stage_s, "stl"):
             design_files = export.write_design_files(
-                out, task, init.finger, best.finger, final_design["theta_step_deg"]
+                out,
+                task,
+                init.finger,
+                best.finger,
+                final_design["theta_step_deg"],
+                scene=ctx.scene,
+                grasps=(vis, outcomes),
             )
         with _timed(stage_s, "plots"):
             fig1 = _fig1(

@@ -275,6 +275,12 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     assert dataclasses.asdict(final.finger) == {**dataclasses.asdict(t.finger), **want}
     assert final.vision.theta_step_deg == rep["final"]["design"]["theta_step_deg"]
     assert (final.perturb, final.sim) == (t.perturb, t.sim)
+    # and so do its pictures: the chosen design's nominal grasp (and the others that exist)
+    pics = rep["design_files"]["pictures"]
+    assert "skipped" not in pics and pics["nominal"]["outcome"] in ("aligned", "misaligned")
+    for info in pics.values():
+        assert (tmp_path / info["png"]).stat().st_size > 0
+    assert (tmp_path / "grasp_nominal.gif").stat().st_size > 0
     # the optimization's simulation failures are accounted for
     sf = rep["sim_failures"]
     assert sf["rollouts"] == 3 * 6 * workflow.num_grasps(t)

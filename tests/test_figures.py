@@ -158,3 +158,30 @@ def test_convergence_and_pareto_labels():
     assert ax.get_title() == "Vision runtime vs compensation margin"
     legend = [t.get_text() for t in ax.get_legend().get_texts()]
     assert legend == ["evaluated designs", "not manufacturable", "Pareto front"]
+
+
+def test_vision_report_fig3_is_the_one_implementation(tmp_path, monkeypatch):
+    from mjxgrip import vision
+
+    report = vision.report
+    made = []
+    fig3 = figures.fig3_figure
+
+    def recorded(*a, **k):
+        made.append(fig3(*a, **k))
+        return made[-1]
+
+    monkeypatch.setattr(figures, "fig3_figure", recorded)
+    rows = [
+        {"step_deg": s, "std_theta_deg": s / 4, "std_theta_template_deg": s / 3, "gross_rate": g}
+        for s, g in ((1.0, 0.0), (2.0, 0.0), (5.0, 0.05))
+    ]
+    runtime = {"jax_s": [0.02, 0.01, 0.005], "device": "cpu", "method": "ncc"}
+    report._fig3(tmp_path / "fig3.png", rows, runtime)
+    assert (tmp_path / "fig3.png").stat().st_size > 0
+    (fig,) = made
+    ax, ax2 = fig.axes
+    assert ax.get_yscale() == "log" and ax.get_xscale() == "log"
+    assert ax.get_title() == "ncc matcher: runtime and angle error vs quantization"
+    assert [t.get_text() for t in ax.get_legend().get_texts()][:1] == ["runtime JAX (cpu)"]
+    assert "5.0% gross" in [t.get_text() for t in ax2.texts]

@@ -275,3 +275,20 @@ def test_show_of_a_folder_without_a_task_is_one_line(tmp_path, capsys):
     assert "neither metrics.json" in err and "Traceback" not in err
     assert cli.main(["show", str(tmp_path / "nope")]) == 2
     assert "is not a folder" in capsys.readouterr().err
+
+
+def test_show_renders_a_run_folder_from_its_final_design(tmp_path):
+    import dataclasses
+
+    from mjxgrip import export
+
+    task = config.load_task("smoke")
+    chosen = dataclasses.replace(task.finger, cutdepth_mm=3.0)
+    export.write_design_toml(
+        tmp_path / export.DESIGN_FILE, dataclasses.replace(task, finger=chosen)
+    )
+    res = api.show_report(tmp_path, (0.0, 0.0, 0.0), width=W, height=H, gif_frames=3)
+    assert res["task_from"].endswith("final_design.toml")
+    assert (tmp_path / "show" / res["png"]).is_file()
+    assert (tmp_path / "show" / res["gif"]).is_file()
+    assert api.load_run_folder(tmp_path)[0].finger == chosen
