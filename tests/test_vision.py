@@ -18,9 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from mjxgrip.kernels.ncc import ncc_direct, ncc_fft
 
 from mjxgrip.config import ConfigError, TaskSpec, VisionSpec, load_task
+from mjxgrip.kernels.ncc import ncc_direct, ncc_fft
 from mjxgrip.vision import (
     bank_for_step,
     build_template_bank,
