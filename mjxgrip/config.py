@@ -236,12 +236,13 @@ class SimSpec:
     # travel is not simulated) and the hand at its grasp height (approach_s = 0: a descent of
     # fingers that clear the part touches nothing); a part the open jaws do not clear is an
     # approach collision. The close covers 1 mm + seating in a groove at 50 mm/s and the force's
-    # rise to its clamp (1000 N/s).
+    # rise to its clamp (1000 N/s). A 10 mm lift clears the table; its cosine ramp peaks at
+    # (pi / lift_s)^2 lift_mm / 2 = 2.2 m/s^2. The hold's last half is the settled window.
     approach_s: float = 0.0
-    close_s: float = 0.2
-    lift_s: float = 0.3
-    hold_s: float = 0.2
-    lift_mm: float = 30.0
+    close_s: float = 0.15
+    lift_s: float = 0.15
+    hold_s: float = 0.1
+    lift_mm: float = 10.0
     # jaw servo closing speed, the same for every force. Slow enough to be quasi-static: at 100
     # mm/s the impact decided grasps near the capture boundary, so a 2 g and a 20 g lever agreed
     # on 92 % of a grid's aligned flags (97 % at 50 mm/s, 99 % at 30 mm/s)

@@ -93,9 +93,10 @@ def test_centred_grasp_aligned_with_both_fingers_in_contact(sc, task):
     # Lifted to the commanded height, at rest in the hand, with little interpenetration.
     a = sc.part_qpos_adr
     assert d.qpos[a + 2] > 0.9 * task.sim.lift_mm * 1e-3
-    hand_vel = d.qvel[sc.lift_qpos_adr]
-    assert np.abs(d.qvel[a : a + 3] - [0, 0, hand_vel]).max() < 1e-3  # < 1 mm/s: no jitter
-    assert np.abs(d.qvel[a + 3 : a + 6]).max() < 0.02  # rad/s
+    v = sc.part_dof_adr  # velocities are indexed by dof, not by qpos address
+    hand_vel = d.qvel[sc.lift_dof_adr]
+    assert np.abs(d.qvel[v : v + 3] - [0, 0, hand_vel]).max() < 1e-3  # < 1 mm/s: no jitter
+    assert np.abs(d.qvel[v + 3 : v + 6]).max() < 0.02  # rad/s
     pen = max(-c.dist for c in d.contact[: d.ncon] if {int(c.geom1), int(c.geom2)} & part)
     assert pen < 0.5e-3
     out, _ = _run(sc, task, _params(task), np.zeros((0, 3)))

@@ -156,7 +156,8 @@ def test_centred_grasp_holds_the_part_in_its_seat(task, imprint_scene):
     assert pen < 0.5e-3
     a = sc.part_qpos_adr
     assert d.qpos[a + 2] > 0.9 * task.sim.lift_mm * 1e-3
-    assert np.abs(d.qvel[a : a + 3] - [0, 0, d.qvel[sc.lift_qpos_adr]]).max() < 1e-3
+    v = sc.part_dof_adr  # velocities are indexed by dof, not by qpos address
+    assert np.abs(d.qvel[v : v + 3] - [0, 0, d.qvel[sc.lift_dof_adr]]).max() < 1e-3
     grasp_x, grasp_y = fingers[0].report["grasp_point_m"]
     assert abs(d.qpos[a] + grasp_x) < 0.1e-3 and abs(d.qpos[a + 1] + grasp_y) < 0.1e-3
     yaw = 2 * math.atan2(d.qpos[a + 6], d.qpos[a + 3])

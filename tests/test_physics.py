@@ -273,7 +273,10 @@ def test_slip_along_the_fingers_is_a_slip():
     heavy = ["part.density_kg_m3=25000", "sim.friction_finger=0.3"]
     task, sc, snaps, out = _one(heavy + ["finger.force_n=0.75"], np.zeros((1, 3)))
     assert _wedge_minimum_n(task, sc) > 0.75
-    assert out.status[0, 0] in (grasp.Status.SLIPPED, grasp.Status.DROPPED)
+    # it slides down through the fingers: slipped, or out of the hand before it rose by half
+    # the lift (never grasped)
+    slid = (grasp.Status.SLIPPED, grasp.Status.DROPPED, grasp.Status.NOT_LIFTED)
+    assert out.status[0, 0] in slid
     a, h = sc.part_qpos_adr, sc.lift_qpos_adr
     z_close = snaps.qpos_close[0, 0, a + 2] - snaps.qpos_close[0, 0, h]
     z_hold = snaps.qpos_hold[0, 0, a + 2] - snaps.qpos_hold[0, 0, h]
