@@ -85,14 +85,17 @@ class Status(enum.IntEnum):
     APPROACH_COLLISION = 7  # the open jaws do not clear the displaced part: a finger lands on it
 
 
-# A hold is settled when, over its last half (HOLD_WINDOW of the hold phase), the part's speed
-# relative to the hand stays below SETTLED_SPEED_M_S, its angular speed below
-# SETTLED_ANG_SPEED_RAD_S and the jaw moves less than SETTLED_JAW_TRAVEL_M (a held part creeps
-# at um/s; a rattling grip moves the jaw by a millimetre).
+# A hold is settled when, over its last half (HOLD_WINDOW of the hold phase), the part moves in
+# the hand by at most SETTLED_TRAVEL_M along any axis and turns by at most SETTLED_TURN_RAD
+# (about a fifth of the default alignment tolerances), and the jaw travels at most
+# SETTLED_JAW_TRAVEL_M: a rattling grip moves the jaw by a millimetre. Ranges of position, not
+# speeds: MJX's JAX implementation holds a part with a high-frequency jitter that C MuJoCo does
+# not show (speeds of 14-34 mm/s; over the 50 ms window 24-56 um and 0.11-0.17 deg, C MuJoCo
+# < 1 um; the default lever at four perturbations, CPU).
 HOLD_WINDOW = 0.5
-SETTLED_SPEED_M_S = 2e-3
-SETTLED_ANG_SPEED_RAD_S = 0.05
-SETTLED_JAW_TRAVEL_M = 5e-5
+SETTLED_TRAVEL_M = 1e-4
+SETTLED_TURN_RAD = math.radians(0.25)
+SETTLED_JAW_TRAVEL_M = 1e-4
 
 
 class Snapshots(NamedTuple):
@@ -104,8 +107,8 @@ class Snapshots(NamedTuple):
     qvel_hold: jax.Array  # (..., nv) at the end of the hold
     time_hold: jax.Array  # (...,) simulated time at the end; C MuJoCo resets an unstable
     # simulation to t = 0, so a short time flags a blow-up there
-    # (..., 3) over the hold window (`hold_window_steps`): the largest speed of the part relative
-    # to the hand (m/s), the largest angular speed of the part (rad/s), the jaw's travel (m);
+    # (..., 3) over the hold window (`hold_window_steps`): the part's largest travel in the hand
+    # along an axis (m), its turn about the vertical (rad), the jaw's travel (m), each max - min;
     # None: not recorded (no settled check)
     hold_motion: jax.Array | None = None
     # (...,) the open jaws' face-to-part clearance at the start (m): < 0 when a finger would land
@@ -292,21 +295,12 @@ def _hold_motion_np(state: np.ndarray, model: mujoco.MjModel, scene, task) -> np
     """`Snapshots.hold_motion` from full C states (n, T, nstate) (FULLPHYSICS layout)."""
     first, last = hold_window_steps(task)
     qpos_off = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME)
-    qvel_off = qpos_off + model.nq
-    w = state[:, first : last + 1]
-    dof = scene.part_dof_adr
-    vel = w[..., qvel_off + dof : qvel_off + dof + 3].copy()
-    vel[..., 2] -= w[..., qvel_off + scene.lift_dof_adr]
-    ang = w[..., qvel_off + dof + 3 : qvel_off + dof + 6]
-    jaw = w[..., qpos_off + scene.finger_qpos_adr[0]]
-    return np.stack(
-        [
-            np.linalg.norm(vel, axis=-1).max(-1),
-            np.linalg.norm(ang, axis=-1).max(-1),
-            jaw.max(-1) - jaw.min(-1),
-        ],
-        -1,
-    )
+    q = state[:, first : last + 1, qpos_off : qpos_off + model.nq]
+    pose = np.asarray(_in_hand_host(scene, task, q.astype(np.float32)), np.float64)
+    jaw = q[..., scene.finger_qpos_adr[0]]
+    span = lambda x: x.max(1) - x.min(1)  # noqa: E731
+    yaw = np.unwrap(pose[..., 2], axis=1)
+    return np.stack([span(pose[..., [0, 1, 3]]).max(-1), span(yaw), span(jaw)], -1)
 
 
 # MuJoCo's C warnings (mju_warning) go to one process-wide handler. By default it prints them to
@@ -571,7 +565,6 @@ def simulate_mjx(
 
     left, right = scene.finger_qpos_adr
     right_body, joint = scene.finger_body_ids[1], scene.finger_joint_ids[0]
-    dof, lift_dof = scene.part_dof_adr, scene.lift_dof_adr
     window_start = hold_window_steps(task)[0]
 
     def one(m, pert):
@@ -584,40 +577,34 @@ def simulate_mjx(
         d = mjx.make_data(m) if data is None else data
         d = d.replace(qpos=qpos0, act=jnp.full_like(d.act, start))
         snaps0 = jnp.zeros((3,) + qpos0.shape, qpos0.dtype)
-        # hold window: max relative speed, max angular speed, jaw min and max
-        motion0 = jnp.array([0.0, 0.0, jnp.inf, -jnp.inf], qpos0.dtype)
+        # hold window: the lowest and highest [x, y, z in the hand, yaw since the window's
+        # start, jaw] seen, and the yaw at the window's start
+        window0 = (
+            jnp.full((5,), jnp.inf, qpos0.dtype),
+            jnp.full((5,), -jnp.inf, qpos0.dtype),
+            jnp.zeros((), qpos0.dtype),
+        )
 
         # One scan over the whole schedule (one compiled step); the phase-end states and the
         # hold window's extremes are kept in the carry rather than stacked per step, so memory
         # stays O(batch).
         def step(carry, xs):
-            d, snaps, motion = carry
+            d, snaps, (lo, hi, yaw0) = carry
             t, u = xs
             d = mjx.step(m, d.replace(ctrl=u))
             snaps = jnp.where((t == ends)[:, None], d.qpos[None], snaps)
-            vel = d.qvel[dof : dof + 3].at[2].add(-d.qvel[lift_dof])
-            jaw = d.qpos[left]
-            now = jnp.stack(
-                [
-                    jnp.linalg.norm(vel),
-                    jnp.linalg.norm(d.qvel[dof + 3 : dof + 6]),
-                    jaw,
-                    jaw,
-                ]
-            )
-            new = jnp.concatenate(
-                [
-                    jnp.maximum(motion[:2], now[:2]),
-                    jnp.minimum(motion[2:3], now[2:3]),
-                    jnp.maximum(motion[3:], now[3:]),
-                ]
-            )
-            motion = jnp.where(t >= window_start, new, motion)
-            return (d, snaps, motion), None
+            pose = _in_hand(scene, task, d.qpos)  # [x, y, yaw, z in the hand]
+            yaw0 = jnp.where(t == window_start, pose[2], yaw0)
+            now = jnp.stack([pose[0], pose[1], pose[3], _wrap(pose[2] - yaw0), d.qpos[left]])
+            inside = t >= window_start
+            lo = jnp.where(inside, jnp.minimum(lo, now), lo)
+            hi = jnp.where(inside, jnp.maximum(hi, now), hi)
+            return (d, snaps, (lo, hi, yaw0)), None
 
         steps = jnp.arange(ctrl.shape[0], dtype=jnp.int32)
-        (d, snaps, motion), _ = jax.lax.scan(step, (d, snaps0, motion0), (steps, ctrl))
-        hold_motion = jnp.stack([motion[0], motion[1], motion[3] - motion[2]])
+        (d, snaps, (lo, hi, _)), _ = jax.lax.scan(step, (d, snaps0, window0), (steps, ctrl))
+        span = hi - lo
+        hold_motion = jnp.stack([span[:3].max(), span[3], span[4]])
         qvel = d.qvel
         if _is_warp(m):
             # MuJoCo Warp drops the contacts or constraint rows that do not fit its buffers
@@ -803,6 +790,9 @@ def _in_hand(scene: scene_lib.Scene, task: TaskSpec, qpos: jax.Array) -> jax.Arr
     return jnp.stack([pos[..., 0], pos[..., 1], _yaw(quat), pos[..., 2] - hand_z], -1)
 
 
+_in_hand_host = host_jit(_in_hand, static_argnums=(0, 1))  # the C engine's hold window
+
+
 def _finite_part_position(scene: scene_lib.Scene, qpos: jax.Array) -> jax.Array:
     a = scene.part_qpos_adr
     return jnp.where(jnp.isfinite(qpos[..., a : a + 3]), qpos[..., a : a + 3], 1e3)
@@ -887,8 +877,8 @@ def classify(
     if snaps.hold_motion is not None:
         mo = jnp.asarray(snaps.hold_motion, jnp.float32)
         unsettled = (
-            (mo[..., 0] > SETTLED_SPEED_M_S)
-            | (mo[..., 1] > SETTLED_ANG_SPEED_RAD_S)
+            (mo[..., 0] > SETTLED_TRAVEL_M)
+            | (mo[..., 1] > SETTLED_TURN_RAD)
             | (mo[..., 2] > SETTLED_JAW_TRAVEL_M)
         )
     else:

@@ -293,9 +293,7 @@ def test_held_parts_are_settled_over_the_hold_window():
     _, snaps, out = _rollouts(task, np.concatenate([np.zeros((1, 3)), perts]))
     ok = np.asarray(out.status[0]) == grasp.Status.SUCCESS
     assert ok.mean() > 0.9
-    bound = np.array(
-        [grasp.SETTLED_SPEED_M_S, grasp.SETTLED_ANG_SPEED_RAD_S, grasp.SETTLED_JAW_TRAVEL_M]
-    )
+    bound = np.array([grasp.SETTLED_TRAVEL_M, grasp.SETTLED_TURN_RAD, grasp.SETTLED_JAW_TRAVEL_M])
     assert np.all(np.asarray(snaps.hold_motion[0])[ok] < bound / 10)
 
 
@@ -307,7 +305,7 @@ def test_a_grasp_still_moving_in_the_hand_is_unsettled_never_success():
     assert out.status[0, 0] == grasp.Status.SUCCESS
     params = _params(task)
     for k, bound in enumerate(
-        (grasp.SETTLED_SPEED_M_S, grasp.SETTLED_ANG_SPEED_RAD_S, grasp.SETTLED_JAW_TRAVEL_M)
+        (grasp.SETTLED_TRAVEL_M, grasp.SETTLED_TURN_RAD, grasp.SETTLED_JAW_TRAVEL_M)
     ):
         motion = np.asarray(snaps.hold_motion).copy()
         motion[..., k] = 2 * bound
