@@ -49,7 +49,7 @@ def bench_context(size: str) -> list[dict]:
     imgs, _ = vision.render_scene_set(jax.random.key(0), task, task.align.num_vision_scenes)
     jax.block_until_ready(imgs)
     t2 = time.perf_counter()
-    table, model, _ = api._vision_state(api._vision_key(task))
+    table, model, _ = api._vision_state(api.vision_key(task))
     t3 = time.perf_counter()
     return [
         record(

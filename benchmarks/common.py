@@ -84,7 +84,7 @@ def record(name: str, **fields: Any) -> dict[str, Any]:
         "versions": _versions(),
     }
     rec.update(fields)
-    return json.loads(json.dumps(rec, default=_jsonable))
+    return json.loads(json.dumps(rec, default=jsonable))
 
 
 def emit(rec: dict[str, Any], out: str = "") -> None:
@@ -106,7 +106,7 @@ def apply_model_options(model: Any, variant: dict[str, Any]) -> None:
             setattr(model.opt, key[4:], val)
 
 
-def _jsonable(x: Any) -> Any:
+def jsonable(x: Any) -> Any:
     try:
         import numpy as np
 

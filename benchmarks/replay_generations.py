@@ -97,7 +97,7 @@ def main(argv=None) -> int:
     # runs that loaded it from one cache folder share it
     from mjxgrip import cache
 
-    vtask = api._vision_key(task)
+    vtask = api.vision_key(task)
     own = cache.load_run_state(args.runs[0] / cache.RUN_FILE, vtask)
     if own is None:
         raise ValueError(f"{args.runs[0] / cache.RUN_FILE} is missing or of another task")

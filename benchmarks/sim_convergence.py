@@ -46,7 +46,7 @@ def _finger(task: config.TaskSpec, design: dict) -> geometry.FingerParams:
 def main(argv=None) -> int:
     run, report, task, out_file = run_folder_args(argv)
     task = dataclasses.replace(task, engine=dataclasses.replace(task.engine, engine="c"))
-    vtask = api._vision_key(task)
+    vtask = api.vision_key(task)
     own = cache.load_run_state(run / cache.RUN_FILE, vtask)
     if own is not None:
         api.pin_vision_state(vtask, own)
@@ -60,7 +60,7 @@ def main(argv=None) -> int:
         design = report[which]["design"]
         finger = _finger(task, design)
         step = jnp.float32(math.radians(design["theta_step_deg"]))
-        vis = api._vision_perturbations(
+        vis = api.vision_perturbations(
             key, ctx.table, vision.errors_for_step(ctx.table, step), num
         )
         perts = np.concatenate([ctx.grid, np.asarray(vis)]).astype(np.float32)[None]

@@ -1,11 +1,13 @@
 """mjxgrip: design gripper fingers and tune a vision pose estimator together, in simulation.
 
 Public API (re-exports only):
-  evaluate_batch, Design, VisionParams, Metrics, check_design, initial_design  (mjxgrip.api)
+  prepare, evaluate_batch, Design, VisionParams, Metrics, check_design,
+  initial_design                                                                (mjxgrip.api)
   FingerParams, PARAM_BOUNDS                                                    (mjxgrip.geometry)
   TaskSpec and the section specs, load_task                                     (mjxgrip.config)
   minimize, MinimizeResult: CMA-ES on your own objective                        (mjxgrip.optimize)
-Modules: config, geometry, scene, grasp, vision, optimize, api, workflow, imprint, parallel, cli.
+Modules: config, geometry, scene, grasp, vision, optimize, api, workflow, pipeline, schedule,
+figures, align, imprint, parallel, cli.
 """
 
 import importlib
@@ -21,6 +23,7 @@ _EXPORTS = {
             "check_design",
             "evaluate_batch",
             "initial_design",
+            "prepare",
             "task_context",
         ),
         "mjxgrip.api",
@@ -50,10 +53,12 @@ _EXPORTS = {
 # submodules reachable as attributes (`import mjxgrip; mjxgrip.api`), as when this file
 # imported them eagerly
 _SUBMODULES = (
+    "align",
     "api",
     "cache",
     "cli",
     "config",
+    "figures",
     "files",
     "geometry",
     "grasp",
@@ -61,7 +66,9 @@ _SUBMODULES = (
     "kernels",
     "optimize",
     "parallel",
+    "pipeline",
     "scene",
+    "schedule",
     "vision",
     "workflow",
 )
@@ -107,5 +114,6 @@ __all__ = [
     "initial_design",
     "load_task",
     "minimize",
+    "prepare",
     "task_context",
 ]

@@ -17,7 +17,9 @@ warp-lang is installed (`engine.impl = "auto"`) or in MJX's JAX implementation. 
 through `jax.pure_callback`: still callable under jit/vmap/scan, but the rollouts leave the graph.
 
 Per-task state that is expensive and key-independent (scene, MJX model, vision table, runtime
-model) is built once per task by `task_context(task)` and cached.
+model) is built once, on the host, by `ctx = prepare(task)`, and passed explicitly:
+`evaluate_batch(key, design, ctx)`. `evaluate_batch(key, design, task=task)` still works: it
+uses `task_context(task)`, a per-process memo of `prepare(task)` (kept for compatibility).
 """
 
 from __future__ import annotations
@@ -25,25 +27,20 @@ from __future__ import annotations
 import dataclasses
 import functools
 import importlib.util
-import json
 import logging
 import math
-import threading
 import time
-import warnings
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxgrip import geometry, grasp, optimize
+from mjxgrip import geometry, grasp, optimize, vision
 from mjxgrip import scene as scene_lib
-from mjxgrip.config import ConfigError, OptimizeSpec, PartSpec, TaskSpec, task_to_dict
-from mjxgrip.parallel import host_jit
+from mjxgrip.cache import load_vision_state, save_vision_state
+from mjxgrip.config import ConfigError, OptimizeSpec, PartSpec, TaskSpec
 
 log = logging.getLogger("mjxgrip")
 
@@ -52,7 +49,11 @@ __all__ = [
     "Design",
     "Metrics",
     "TaskContext",
+    "VisionState",
+    "prepare",
     "task_context",
+    "vision_key",
+    "vision_state_for",
     "resolve_engine",
     "resolve_impl",
     "engine_label",
@@ -60,7 +61,6 @@ __all__ = [
     "check_design",
     "check_task",
     "evaluate_batch",
-    "align_report",
 ]
 
 
@@ -175,8 +175,6 @@ def _runtime_model(task: TaskSpec, *, bank=None, images=None):
       images: (S, H, W) scenes (the vision table's): the first `vision.runtime_images` are
         timed; None, or fewer: rendered here.
     """
-    from mjxgrip import vision
-
     spec = task.vision
     al = task.align
     if al.runtime_per_template_s > 0:
@@ -185,14 +183,12 @@ def _runtime_model(task: TaskSpec, *, bank=None, images=None):
             per_template_s=jnp.float32(al.runtime_per_template_s),
             label="config",
         )
-    from mjxgrip.vision.report import measure_runtime
-
     # Four template counts; `measure_runtime` fits the line (non-negative intercept and slope).
     be = spec.runtime_backend
     n = spec.runtime_images
     if images is None or images.shape[0] < n:
         images, _ = vision.render_scene_set(jax.random.key(spec.seed + 1), task, n)
-    rt = measure_runtime(
+    rt = vision.measure_runtime(
         task,
         (20.0, 10.0, 5.0, 2.5),
         np.asarray(images[:n]),
@@ -209,7 +205,7 @@ def _runtime_model(task: TaskSpec, *, bank=None, images=None):
     return dataclasses.replace(fit, label=f"{fit.label} (measured, {where})")
 
 
-def _vision_key(task: TaskSpec) -> TaskSpec:
+def vision_key(task: TaskSpec) -> TaskSpec:
     """The part of a task that the vision table and runtime model depend on (not the finger, not
     the initial rotation step): tasks that differ elsewhere share them."""
     return TaskSpec(
@@ -220,28 +216,26 @@ def _vision_key(task: TaskSpec) -> TaskSpec:
     )
 
 
-# Vision states given by the caller (a resumed run's own), used before the cache or computing.
-_PINNED: dict[TaskSpec, tuple[Any, Any, dict[str, Any]]] = {}
+# (VisionTable, RuntimeModel, where they came from: {"source": "computed" | "cache" | ...})
+VisionState = tuple[Any, Any, dict[str, Any]]
+# `submit(fn, *args) -> Future`: runs `fn(*args)` beside the caller (`schedule.thread_submit`)
+Submit = Callable[..., Any]
 
 
-def pin_vision_state(vtask: TaskSpec, state: tuple[Any, Any, dict[str, Any]]) -> None:
-    """Use `state` = (VisionTable, RuntimeModel, info) for the vision task `vtask`
-    (`_vision_key(task)`) in this process: `mjxgrip run --resume` pins the interrupted run's.
-    Call it before the task is first evaluated (its context is built once)."""
-    _PINNED[vtask] = state
+def vision_state_for(vtask: TaskSpec, *, submit: Submit | None = None) -> VisionState:
+    """(VisionTable, RuntimeModel, where they came from) of a vision task (`vision_key(task)`):
+    from the on-disk cache (`mjxgrip.cache`) when this machine has computed them before, else
+    computed now (and cached).
 
-
-@functools.lru_cache(maxsize=4)
-def _vision_state(vtask: TaskSpec) -> tuple[Any, Any, dict[str, Any]]:
-    """(VisionTable, RuntimeModel, where they came from) of a vision task: pinned by the caller
-    (`pin_vision_state`), from the on-disk cache (`mjxgrip.cache`) when this machine has
-    computed them before, else computed now."""
-    from mjxgrip import cache, vision
-
-    if vtask in _PINNED:
-        return _PINNED[vtask]
+    Args:
+      vtask: the vision task.
+      submit: runs the runtime model's timing beside the table's scoring on an accelerator (an
+        OpenCV timing on one CPU core, the scoring on the device); None, or a CPU-only host
+        (where the scoring's XLA work takes every core, so a timing beside it would measure
+        the contention): one after the other.
+    """
     t0 = time.perf_counter()
-    cached = cache.load_vision_state(vtask)
+    cached = load_vision_state(vtask)
     if cached is not None:
         log.info(
             "vision table and runtime model loaded from %s (written %s) in %.1f s",
@@ -259,10 +253,7 @@ def _vision_state(vtask: TaskSpec) -> tuple[Any, Any, dict[str, Any]]:
         return out
 
     # The table's templates and scenes (rendered side by side), then its scores. The runtime
-    # model times banks taken from the table's templates, on its first scenes. On an
-    # accelerator it runs in a thread beside the scoring (an OpenCV timing on one CPU core,
-    # the scoring on the device); on a CPU-only host the scoring's XLA work takes every core,
-    # so they run one after the other: a timing beside it would measure the contention.
+    # model times banks taken from the table's templates, on its first scenes.
     grid, bank, images, truth = timed(
         "inputs",
         lambda: vision.table_inputs(
@@ -272,20 +263,17 @@ def _vision_state(vtask: TaskSpec) -> tuple[Any, Any, dict[str, Any]]:
             max_step_deg=vtask.optimize.max_theta_step_deg,
         ),
     )
-    beside = jax.default_backend() != "cpu"
+    beside = submit is not None and jax.default_backend() != "cpu"
 
     def model_fn():
         return _runtime_model(vtask, bank=bank, images=images)
 
-    with ThreadPoolExecutor(1, thread_name_prefix="mjxgrip-runtime") as pool:
-        model_future = pool.submit(timed, "model", model_fn) if beside else None
-        table = timed(
-            "scores",
-            lambda: jax.block_until_ready(
-                vision.table_from_inputs(vtask, grid, bank, images, truth)
-            ),
-        )
-        model = model_future.result() if beside else timed("model", model_fn)
+    model_future = submit(timed, "model", model_fn) if beside else None
+    table = timed(
+        "scores",
+        lambda: jax.block_until_ready(vision.table_from_inputs(vtask, grid, bank, images, truth)),
+    )
+    model = model_future.result() if beside else timed("model", model_fn)
     log.info(
         "vision table (%d scenes x %d angles): templates and scenes %.1f s, scores %.1f s; "
         "runtime model %.1f s (%s); %.1f s in all",
@@ -297,66 +285,44 @@ def _vision_state(vtask: TaskSpec) -> tuple[Any, Any, dict[str, Any]]:
         "beside the scores" if beside else "after them",
         time.perf_counter() - t0,
     )
-    return table, model, cache.save_vision_state(vtask, table, model)
+    return table, model, save_vision_state(vtask, table, model)
 
 
-def task_context(task: TaskSpec) -> TaskContext:
-    """Build (once per task) the scene, MJX model, perturbation grid, vision table and runtime
-    model. Safe to call inside a jit trace (the first `evaluate_batch` of a task usually is):
-    the host-side preparation then runs eagerly, not staged into the caller's graph."""
-    with jax.ensure_compile_time_eval():
-        return _task_context(task)
+def prepare(
+    task: TaskSpec, vision_state: VisionState | None = None, *, submit: Submit | None = None
+) -> TaskContext:
+    """All host work of a task, once: the scene, MJX model, perturbation grid, vision table and
+    runtime model. Pass the result to `evaluate_batch(key, design, ctx)`.
 
-
-def _in_thread(fn: Callable[..., Any], *args: Any, name: str) -> Future:
-    """`fn(*args)` in a new daemon thread; its result or exception comes through the Future."""
-    future: Future = Future()
-
-    def run():
-        if future.set_running_or_notify_cancel():
-            try:
-                future.set_result(fn(*args))
-            except BaseException as e:  # noqa: BLE001 - handed to the caller through the future
-                future.set_exception(e)
-
-    threading.Thread(target=run, name=name, daemon=True).start()
-    return future
-
-
-def check_perturb_mode(task: TaskSpec, where: str = "evaluate_batch") -> None:
-    """Refuse `perturb.mode = "uniform"`: `mjxgrip align`, `mjxgrip run` and `evaluate_batch`
-    roll out the regular grid (perturb.x_mm, y_mm, theta_deg) only, and would otherwise ignore
-    the mode while reporting it (`grasp.sample_perturbations` draws the uniform samples for a
-    caller's own rollouts).
+    Args:
+      task: the task.
+      vision_state: the task's (VisionTable, RuntimeModel, info) to use (`mjxgrip run --resume`
+        passes the interrupted run's); None: `vision_state_for(vision_key(task))`.
+      submit: runs the vision state beside the scene's compile and its model's transfer to the
+        device (MuJoCo Warp's set-up, seconds on a GPU), and the runtime timing beside the
+        table's scores (`vision_state_for`); None: one after the other, on this thread.
 
     Raises:
-      ConfigError naming perturb.mode and `where`.
+      ConfigError: a task no grasp can succeed in (`check_task`), an unsupported perturb mode.
     """
-    if task.perturb.mode != "grid":
-        raise ConfigError(
-            f"perturb.mode = {task.perturb.mode!r} is not supported by {where}, which rolls out "
-            "the grid perturb.x_mm, y_mm, theta_deg: set perturb.mode = 'grid'"
-        )
-
-
-@functools.lru_cache(maxsize=8)
-def _task_context(task: TaskSpec) -> TaskContext:
     check_perturb_mode(task)
     grasp.check_grid_centred(task.perturb)
     part = task_part(task.part)
     check_task(task, part)
     engine, impl = resolve_engine(task), resolve_impl(task)
-    # The vision state does not depend on the scene: it is computed in a thread while the scene
-    # compiles and its model goes to the device (MuJoCo Warp's set-up, seconds on a GPU). A
-    # daemon thread, so that an error here is raised at once, not after the vision state.
-    vision_future = _in_thread(_vision_state, _vision_key(task), name="mjxgrip-vision")
+    vtask = vision_key(task)
+    pending = None
+    if vision_state is None and submit is not None:
+        pending = submit(vision_state_for, vtask, submit=submit)
     sc = scene_lib.build_scene(task, part)
     mx = None
     if engine == "mjx":
         mx = grasp.put_model(sc.model, impl)
     grid, shape = grasp.grid_perturbations(task.perturb)
     centre = grasp.grid_centre(shape)
-    table, runtime_model, vision_source = vision_future.result()
+    if vision_state is None:
+        vision_state = pending.result() if pending is not None else vision_state_for(vtask)
+    table, runtime_model, vision_source = vision_state
     p0 = geometry.FingerParams.from_spec(task.finger)
     blank = float(p0.length * p0.width * p0.depth)
     return TaskContext(
@@ -373,6 +339,36 @@ def _task_context(task: TaskSpec) -> TaskContext:
         vision_source=vision_source,
         volume_limit_m3=2.0 * blank,
     )
+
+
+def task_context(task: TaskSpec) -> TaskContext:
+    """`prepare(task)`, memoized per task in this process: the compatibility path of
+    `evaluate_batch(key, design, task=task)`. Safe to call inside a jit trace: the host-side
+    preparation then runs eagerly, not staged into the caller's graph. New code calls
+    `prepare` once and passes the context."""
+    with jax.ensure_compile_time_eval():
+        return _memo_context(task)
+
+
+@functools.lru_cache(maxsize=8)
+def _memo_context(task: TaskSpec) -> TaskContext:
+    return prepare(task)
+
+
+def check_perturb_mode(task: TaskSpec, where: str = "evaluate_batch") -> None:
+    """Refuse `perturb.mode = "uniform"`: `mjxgrip align`, `mjxgrip run` and `evaluate_batch`
+    roll out the regular grid (perturb.x_mm, y_mm, theta_deg) only, and would otherwise ignore
+    the mode while reporting it (`grasp.sample_perturbations` draws the uniform samples for a
+    caller's own rollouts).
+
+    Raises:
+      ConfigError naming perturb.mode and `where`.
+    """
+    if task.perturb.mode != "grid":
+        raise ConfigError(
+            f"perturb.mode = {task.perturb.mode!r} is not supported by {where}, which rolls out "
+            "the grid perturb.x_mm, y_mm, theta_deg: set perturb.mode = 'grid'"
+        )
 
 
 def initial_design(task: TaskSpec) -> Design:
@@ -418,7 +414,7 @@ def check_design(design: Design, task: TaskSpec) -> None:
         if s != first:
             raise ValueError(f"design.{k} has shape {s}, expected {first} like the other fields")
     step = np.asarray(design.vision.theta_step_rad, np.float64)
-    lo, hi = _step_bounds(task)
+    lo, hi = step_bounds(task)
     if task.vision.theta_step_deg > task.optimize.max_theta_step_deg:
         raise ValueError(
             f"vision.theta_step_deg = {task.vision.theta_step_deg} exceeds "
@@ -496,12 +492,20 @@ def jitted_evaluate(task: TaskSpec):
     return jax.jit(lambda key, design: evaluate_batch(key, design, task=task))
 
 
-def _step_bounds(task: TaskSpec) -> tuple[float, float]:
+def step_bounds(task: TaskSpec) -> tuple[float, float]:
     return math.radians(task.vision.table_step_deg), math.radians(task.optimize.max_theta_step_deg)
 
 
 # ---------------------------------------------------------------------------------------------
 # Rollouts inside evaluate_batch
+
+
+def _context(ctx: TaskContext | None, task: TaskSpec | None) -> TaskContext:
+    if (ctx is None) == (task is None):
+        raise TypeError(
+            "pass the task's context (`ctx = mjxgrip.prepare(task)`) or task=, not both"
+        )
+    return task_context(task) if ctx is None else ctx
 
 
 def _rollouts(ctx: TaskContext, finger: geometry.FingerParams, perts: jax.Array) -> grasp.Snapshots:
@@ -540,7 +544,7 @@ def _rollouts(ctx: TaskContext, finger: geometry.FingerParams, perts: jax.Array)
     return jax.pure_callback(host, shapes, finger, perts, vmap_method="sequential")
 
 
-def _vision_perturbations(key, table, errors: jax.Array, num: int) -> jax.Array:
+def vision_perturbations(key, table, errors: jax.Array, num: int) -> jax.Array:
     """Grasp perturbations (num, 3) caused by matcher errors (S, 3) of one design on the
     vision table's (`vision.VisionTable`) scenes.
 
@@ -557,7 +561,7 @@ def _vision_perturbations(key, table, errors: jax.Array, num: int) -> jax.Array:
     return jnp.stack([c * dx - s * dy, s * dx + c * dy, -err[:, 2]], -1)
 
 
-def _vision_stats(table, errors: jax.Array, step: jax.Array) -> tuple[jax.Array, ...]:
+def vision_stats(table, errors: jax.Array, step: jax.Array) -> tuple[jax.Array, ...]:
     ang = jnp.abs(errors[:, 2])
     pos = jnp.linalg.norm(errors[:, :2], axis=-1)
     gross = (ang > jnp.maximum(table.gross_angle_rad, step)) | (pos > table.gross_position_m)
@@ -577,11 +581,9 @@ def _vision_stats(table, errors: jax.Array, step: jax.Array) -> tuple[jax.Array,
     )
 
 
-def _vision_side(table, runtime_model, step: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+def vision_side(table, runtime_model, step: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Matcher errors (D, S, 3), template counts (D,) and runtime per pick (D,) of steps (D,),
     from a vision table and runtime model (`vision.VisionTable`, `vision.RuntimeModel`)."""
-    from mjxgrip import vision
-
     errors = jax.vmap(lambda s: vision.errors_for_step(table, s))(step)
     num_t = vision.num_templates_for_step(step, table.range_rad)
     return errors, num_t, vision.predict_runtime_s(runtime_model, num_t)
@@ -597,7 +599,13 @@ def _manufacturing(ctx: TaskContext, finger: geometry.FingerParams) -> tuple[jax
     )
 
 
-def evaluate_batch(key: jax.Array, design: Design, *, task: TaskSpec) -> Metrics:
+def evaluate_batch(
+    key: jax.Array,
+    design: Design,
+    ctx: TaskContext | None = None,
+    *,
+    task: TaskSpec | None = None,
+) -> Metrics:
     """Evaluate a batch of joint finger + vision designs.
 
     Pure and un-jitted (jit it at the top, with `task` static); works under jit, vmap and
@@ -613,22 +621,25 @@ def evaluate_batch(key: jax.Array, design: Design, *, task: TaskSpec) -> Metrics
         `mjxgrip.geometry.PARAM_BOUNDS`) and `VisionParams.theta_step_rad` in
         [vision.table_step_deg, optimize.max_theta_step_deg] (radians). Validate host-side
         inputs with `check_design` first: inside a trace values cannot be checked.
-      task: the task (static).
+      ctx: the task's context (`prepare(task)`), closed over or static under jit.
+      task: instead of `ctx` (compatibility): the task (static); its context is
+        `task_context(task)`.
 
     Returns:
       `Metrics` with leading axis (D,).
     """
-    ctx = task_context(task)
+    ctx = _context(ctx, task)
+    task = ctx.task
     finger, step = design.finger, jnp.asarray(design.vision.theta_step_rad, jnp.float32)
     num_designs = step.shape[0]
 
     with jax.named_scope("vision"):
-        errors, num_t, runtime = _vision_side(ctx.table, ctx.runtime_model, step)
-        stats = jax.vmap(lambda e, s: _vision_stats(ctx.table, e, s))(errors, step)
+        errors, num_t, runtime = vision_side(ctx.table, ctx.runtime_model, step)
+        stats = jax.vmap(lambda e, s: vision_stats(ctx.table, e, s))(errors, step)
 
     with jax.named_scope("perturb"):
         nv = task.align.num_compensation_grasps
-        vis = jax.vmap(lambda e: _vision_perturbations(key, ctx.table, e, nv))(errors)  # (D, nv, 3)
+        vis = jax.vmap(lambda e: vision_perturbations(key, ctx.table, e, nv))(errors)  # (D, nv, 3)
         grid = jnp.broadcast_to(jnp.asarray(ctx.grid), (num_designs,) + ctx.grid.shape)
         perts = jnp.concatenate([grid, vis], axis=1)
 
@@ -675,7 +686,13 @@ def evaluate_batch(key: jax.Array, design: Design, *, task: TaskSpec) -> Metrics
     )
 
 
-def compensation_draws(keys: jax.Array, design: Design, *, task: TaskSpec) -> dict[str, jax.Array]:
+def compensation_draws(
+    keys: jax.Array,
+    design: Design,
+    ctx: TaskContext | None = None,
+    *,
+    task: TaskSpec | None = None,
+) -> dict[str, jax.Array]:
     """Compensation rates of designs on several draws of vision-drawn grasps, without the grid.
 
     For each key the same grasps as `evaluate_batch(key, design, task=task)` draws, all draws in
@@ -687,19 +704,20 @@ def compensation_draws(keys: jax.Array, design: Design, *, task: TaskSpec) -> di
     Args:
       keys: (K,) PRNG keys, one per draw.
       design: `Design` with leading batch axis (D,).
-      task: the task (static).
+      ctx: the task's context (`prepare`); or `task` (compatibility), as for `evaluate_batch`.
 
     Returns:
       {"compensation_rate": (D, K), "runtime_s", "stress_index", "sane": (D,)}.
     """
-    ctx = task_context(task)
+    ctx = _context(ctx, task)
+    task = ctx.task
     finger, step = design.finger, jnp.asarray(design.vision.theta_step_rad, jnp.float32)
     num_designs, num_draws = step.shape[0], keys.shape[0]
     nv = task.align.num_compensation_grasps
-    errors, _, runtime = _vision_side(ctx.table, ctx.runtime_model, step)
-    vis = jax.vmap(
-        lambda k: jax.vmap(lambda e: _vision_perturbations(k, ctx.table, e, nv))(errors)
-    )(keys)  # (K, D, nv, 3)
+    errors, _, runtime = vision_side(ctx.table, ctx.runtime_model, step)
+    vis = jax.vmap(lambda k: jax.vmap(lambda e: vision_perturbations(k, ctx.table, e, nv))(errors))(
+        keys
+    )  # (K, D, nv, 3)
     vis = jnp.moveaxis(vis, 0, 1).reshape(num_designs, num_draws * nv, 3)
     nominal = jnp.broadcast_to(jnp.asarray(ctx.grid[ctx.centre]), (num_designs, 1, 3))
     snaps = _rollouts(ctx, finger, jnp.concatenate([nominal, vis], axis=1))
@@ -711,277 +729,3 @@ def compensation_draws(keys: jax.Array, design: Design, *, task: TaskSpec) -> di
         "stress_index": stress,
         "sane": sane,
     }
-
-
-# ---------------------------------------------------------------------------------------------
-# mjxgrip align
-
-
-def _plot_outcome_map(path: Path, aligned, status, grid_shape, spec, box, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    xs, ys, ts = grasp.grid_axes(spec)
-    a = np.asarray(aligned, float).reshape(grid_shape)
-    st = np.asarray(status).reshape(grid_shape)
-    frac = a.mean(axis=1)  # over y: (nx, nt)
-    fail = (st == grasp.Status.SIM_FAILURE).mean(axis=1)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    ext = [math.degrees(ts[0]), math.degrees(ts[-1]), xs[0] * 1e3, xs[-1] * 1e3]
-    dt = math.degrees(ts[1] - ts[0]) / 2 if len(ts) > 1 else 0.5
-    dx = (xs[1] - xs[0]) * 1e3 / 2 if len(xs) > 1 else 0.5
-    ext = [ext[0] - dt, ext[1] + dt, ext[2] - dx, ext[3] + dx]
-    im = axes[0].imshow(
-        frac, origin="lower", aspect="auto", extent=ext, vmin=0, vmax=1, cmap="viridis"
-    )
-    hx, hy, ht = (float(v) for v in box)
-    axes[0].add_patch(
-        plt.Rectangle(
-            (-math.degrees(ht), -hx * 1e3),
-            2 * math.degrees(ht),
-            2 * hx * 1e3,
-            fill=False,
-            ec="red",
-            lw=2,
-            label=f"capability box (+-{hy * 1e3:.1f} mm in y)",
-        )
-    )
-    axes[0].set_xlabel("perturbation dtheta [deg]")
-    axes[0].set_ylabel("perturbation dx (closing axis) [mm]")
-    axes[0].set_title("fraction aligned (over dy)")
-    axes[0].legend(loc="upper right", fontsize=8)
-    fig.colorbar(im, ax=axes[0])
-    mid = grid_shape[0] // 2
-    cls = st[mid]  # (ny, nt) at dx = 0
-    # one colour per grasp.Status, in its order (SUCCESS: success but misaligned)
-    colour = {
-        grasp.Status.SUCCESS: "#2a9d8f",
-        grasp.Status.SLIPPED: "#e9c46a",
-        grasp.Status.DROPPED: "#f4a261",
-        grasp.Status.MISSED: "#e76f51",
-        grasp.Status.SIM_FAILURE: "#6d597a",
-        grasp.Status.NOT_LIFTED: "#b5838d",
-        grasp.Status.UNSETTLED: "#9c6644",
-        grasp.Status.APPROACH_COLLISION: "#adb5bd",
-    }
-    status_colours = [colour[s] for s in grasp.Status]
-    cmap = matplotlib.colors.ListedColormap(status_colours)
-    ext2 = [ext[0], ext[1], ys[0] * 1e3 - 0.5, ys[-1] * 1e3 + 0.5]
-    shown = np.where(np.asarray(aligned).reshape(grid_shape)[mid], -1, cls)
-    cmap2 = matplotlib.colors.ListedColormap(["#1d3557"] + list(cmap.colors))
-    axes[1].imshow(
-        shown + 1,
-        origin="lower",
-        aspect="auto",
-        extent=ext2,
-        vmin=-0.5,
-        vmax=len(cmap2.colors) - 0.5,
-        cmap=cmap2,
-        interpolation="nearest",
-    )
-    axes[1].set_xlabel("perturbation dtheta [deg]")
-    axes[1].set_ylabel("perturbation dy (lateral) [mm]")
-    names = ["aligned", "success, misaligned"] + [
-        s.name.lower().replace("_", " ") for s in list(grasp.Status)[1:]
-    ]
-    handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in cmap2.colors]
-    axes[1].legend(handles, names, fontsize=7, loc="upper right")
-    axes[1].set_title("outcome at dx = 0")
-    fig.suptitle(title + (f"   (sim failures {fail.mean():.1%})" if fail.any() else ""))
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-_in_hand_host = host_jit(grasp._in_hand, static_argnums=(0, 1))  # [x, y, yaw, z - hand z]
-
-
-def symmetry_report(task: TaskSpec, part: geometry.Part) -> dict[str, Any]:
-    """The part's rotational symmetry as configured (`part.symmetry`) and as detected from its
-    mesh (`geometry.detect_symmetry`); warns (UserWarning) when they differ, since the yaw check
-    then either means nothing (a symmetric part checked as "none") or passes turned parts."""
-    found, order = geometry.detect_symmetry(part.mesh)
-    key, key_order = task.part.symmetry, task.part.symmetry_order
-    out: dict[str, Any] = {
-        "symmetry": key,
-        "symmetry_order": key_order,
-        "detected": found,
-        "detected_order": order,
-    }
-    if (found, order) != (key, key_order):
-        said = f"'n-fold' with part.symmetry_order = {order}" if found == "n-fold" else repr(found)
-        out["note"] = (
-            f"the part's mesh looks {said} about the vertical, but part.symmetry = {key!r}"
-            + (f" (order {key_order})" if key == "n-fold" else "")
-            + f": the yaw check works modulo the key; set part.symmetry = {found!r}"
-            + (f" and part.symmetry_order = {order}" if found == "n-fold" else "")
-            + " if the part's function has that symmetry too"
-        )
-        warnings.warn(out["note"], UserWarning, stacklevel=3)
-    return out
-
-
-def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) -> dict[str, Any]:
-    """`mjxgrip align`: the alignment capability of the task's finger over the perturbation grid.
-
-    Writes into `out_dir`: `outcome_map.png` (fraction aligned over dx x dtheta with the
-    capability box, outcome classes at dx = 0), `outcomes.csv` (every grid grasp),
-    `metrics.json` (all metrics and the resolved config), `finger.stl` (mm). With
-    `finger.kind = "imprint"` the two fingers differ: `finger_left.stl` and `finger_right.stl`
-    (mm, each in its finger frame) replace `finger.stl`, and metrics.json gains an "imprint"
-    block (pieces, volumes, decomposition deviations per finger).
-
-    Returns:
-      The metrics dict written to metrics.json.
-    """
-    from tqdm.auto import tqdm
-
-    from mjxgrip.files import check_writable_dir
-
-    check_perturb_mode(task, "mjxgrip align")
-    grasp.check_grid_centred(task.perturb)
-    out = check_writable_dir(out_dir, "the output folder (--out)")
-    params = geometry.FingerParams.from_spec(task.finger)
-    imprint = task.finger.kind == "imprint"
-    # an imprint finger has no cut-out parameters; its blank, jaw and force bounds still apply
-    geometry.check_finger_params(params, "flat" if imprint else task.finger.cut)
-    engine = resolve_engine(task)
-    part = task_part(task.part)
-    check_task(task, part)  # before any simulation
-    symmetry = symmetry_report(task, part)
-    if imprint:
-        sc, fingers = scene_lib.build_imprint_scene(task, part)
-    else:
-        sc = scene_lib.build_scene(task, part)
-    perts, shape = grasp.grid_perturbations(task.perturb)
-    centre = grasp.grid_centre(shape)
-    batch = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], params)
-    t0 = time.perf_counter()
-    bar = tqdm(
-        total=len(perts), desc=f"grasps ({engine_label(task)})", unit="grasp", disable=not progress
-    )
-    if engine == "c":
-        snaps = grasp.simulate_c(
-            sc,
-            task,
-            batch,
-            perts,
-            num_threads=task.engine.num_threads,
-            chunk=256,
-            progress=bar.update,
-        )
-    else:
-        impl = resolve_impl(task)
-        mx = grasp.put_model(sc.model, impl)
-        bm, axes = scene_lib.apply_designs_mjx(mx, sc, jax.tree_util.tree_map(jnp.asarray, batch))
-        chunk = 8192
-        d0 = grasp.make_template_data(sc.model, impl, min(chunk, len(perts)))
-        fn = jax.jit(lambda m, p: grasp.simulate_mjx(m, axes, sc, task, p, data=d0))
-        parts = []
-        for s in range(0, len(perts), chunk):
-            p = perts[s : s + chunk]
-            pad = chunk - len(p) if len(perts) > chunk else 0
-            res = fn(bm, jnp.asarray(np.concatenate([p, np.zeros((pad, 3), np.float32)])))
-            num = len(p)
-            parts.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:, :num], res))  # noqa: B023
-            bar.update(len(p))
-        snaps = grasp.Snapshots(*(np.concatenate(xs, axis=1) for xs in zip(*parts, strict=True)))
-    bar.close()
-    sim_s = time.perf_counter() - t0
-    outc = grasp.classify_host(sc, task, snaps, batch.stroke, nominal=centre)
-    axial = task.part.symmetry == "axial"
-    am = host_jit(grasp.alignment_metrics, static_argnames="ignore_yaw")(
-        outc, perts, ignore_yaw=axial
-    )
-    box = host_jit(grasp.capability_box, static_argnums=1)(
-        outc.aligned.reshape((1,) + shape), task.perturb
-    )[0]
-    tie_widths, tied = host_jit(grasp.capability_box_ties, static_argnums=1)(
-        outc.aligned.reshape((1,) + shape), task.perturb
-    )
-    ties = np.asarray(tie_widths)[np.asarray(tied)[0]]
-    status = np.asarray(outc.status)[0]
-    counts = {s.name.lower(): int((status == s).sum()) for s in grasp.Status}
-    blank = float(params.length * params.width * params.depth)
-    metrics = {
-        "engine": engine,
-        "engine_label": engine_label(task),
-        "num_grasps": int(len(perts)),
-        "simulation_s": sim_s,
-        "success_rate": float(am.success_rate[0]),
-        "alignment_rate": float(am.alignment_rate[0]),
-        "variance_alignment": float(am.variance_alignment[0]),
-        "sigma_pos_mm": float(am.sigma_pos_m[0]) * 1e3,
-        "sigma_ang_deg": math.degrees(float(am.sigma_ang_rad[0])),
-        "capability_box": {
-            "dx_mm": float(box[0]) * 1e3,
-            "dy_mm": float(box[1]) * 1e3,
-            "dtheta_deg": math.degrees(float(box[2])),
-        },
-        # every box of the maximal normalized volume, best first (the first is capability_box):
-        # ties go to the largest smallest normalized half-width, then dx, dy, dtheta
-        "capability_box_ties": [
-            {
-                "dx_mm": float(w[0]) * 1e3,
-                "dy_mm": float(w[1]) * 1e3,
-                "dtheta_deg": math.degrees(w[2]),
-            }
-            for w in ties
-        ],
-        "status_counts": counts,
-        "symmetry": symmetry,
-        "nominal_in_hand": {
-            "x_mm": float(outc.in_hand[0, centre, 0]) * 1e3,
-            "y_mm": float(outc.in_hand[0, centre, 1]) * 1e3,
-            "theta_deg": math.degrees(float(outc.in_hand[0, centre, 2])),
-        },
-        "finger": {
-            "volume_mm3": float(geometry.finger_volume(params, task.finger.cut)) * 1e9,
-            "volume_index": float(geometry.volume_index(params, task.finger.cut, 2 * blank)),
-            "stress_index": float(
-                geometry.stress_index(params, task.finger.cut, task.align.stress_limit_mpa * 1e6)
-            ),
-        },
-        "config": task_to_dict(task),
-    }
-    if imprint:
-        metrics["finger"], metrics["imprint"] = scene_lib.imprint_metrics(task, fingers)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    err = np.asarray(outc.error)[0]
-    tilt = np.asarray(outc.tilt_rad)[0]
-    # the part's height in the hand at the end of the hold (part origin - the hand's grasp
-    # height, grasp._in_hand's 4th component) and its change against the nominal grasp
-    z_hold = np.asarray(_in_hand_host(sc, task, np.asarray(snaps.qpos_hold, np.float32)))[0, :, 3]
-    err_z = np.asarray(outc.err_z)[0]  # its change against the nominal grasp
-    rows = [
-        "dx_mm,dy_mm,dtheta_deg,status,aligned,err_x_mm,err_y_mm,err_theta_deg,err_tilt_deg,"
-        "err_z_mm,z_in_hand_mm"
-    ]
-    for i, (p, s, a, e) in enumerate(
-        zip(perts, status, np.asarray(outc.aligned)[0], err, strict=True)
-    ):
-        rows.append(
-            f"{p[0] * 1e3:.4f},{p[1] * 1e3:.4f},{math.degrees(p[2]):.4f},"
-            f"{grasp.Status(int(s)).name.lower()},{int(a)},{e[0] * 1e3:.4f},"
-            f"{e[1] * 1e3:.4f},{math.degrees(e[2]):.4f},{math.degrees(tilt[i]):.4f},"
-            f"{err_z[i] * 1e3:.4f},{z_hold[i] * 1e3:.4f}"
-        )
-    (out / "outcomes.csv").write_text("\n".join(rows) + "\n")
-    _plot_outcome_map(
-        out / "outcome_map.png",
-        np.asarray(outc.aligned)[0],
-        status,
-        shape,
-        task.perturb,
-        box,
-        f"{'imprint' if imprint else task.finger.cut} finger: aligned "
-        f"{metrics['alignment_rate']:.1%}, box "
-        f"+-{box[0] * 1e3:.1f} mm x +-{box[1] * 1e3:.1f} mm x +-{math.degrees(box[2]):.1f} deg",
-    )
-    if imprint:
-        scene_lib.export_imprint_stls(fingers, out, units="mm")
-    else:
-        geometry.export_finger_stl(params, task.finger.cut, out / "finger.stl", units="mm")
-    return metrics

@@ -1,6 +1,6 @@
 """On-disk cache of a task's vision state: the vision table and the runtime model.
 
-Both depend only on the task's vision side (`api._vision_key`), not on the finger, and take
+Both depend only on the task's vision side (`api.vision_key`), not on the finger, and take
 most of a task's preparation: on an H100 the 1000-scene table took 18.7 s and the OpenCV runtime
 model 16.2 s of 38.9 s (benchmarks/RESULTS.md). A later run of a task with the same vision side
 loads them instead.

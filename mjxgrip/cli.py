@@ -78,7 +78,7 @@ def _print_summary(title: str, data: dict, keys) -> None:
 
 
 def cmd_align(args) -> int:
-    from mjxgrip.api import align_report
+    from mjxgrip.align import align_report  # heavy: lazy (jax, mujoco; `--help` stays fast)
 
     task = _task(args)
     check_writable_dir(args.out, "--out")
@@ -154,7 +154,7 @@ def cmd_calibrate(args) -> int:
 def cmd_run(args) -> int:
     from mjxgrip.cache import enable_compilation_cache
     from mjxgrip.parallel import initialize_distributed
-    from mjxgrip.workflow import run
+    from mjxgrip.pipeline import run  # heavy: lazy (jax, mujoco; `--help` stays fast)
 
     task = _task(args)
     # a resumed run's folder must exist (and hold its checkpoint: `run` checks before it writes)

@@ -207,7 +207,7 @@ def _finger_docs() -> dict[str, tuple[str, str]]:
         elif line.strip() == "" and current:
             current = None
     out = {}
-    for name, (key, factor, _unit_name) in geometry._SPEC_KEYS.items():
+    for name, (key, factor, _unit_name) in geometry.SPEC_KEYS.items():
         lo, hi = geometry.PARAM_BOUNDS[name]
         text = re.sub(r"\s*\[(m|rad|N)\]\.?$", "", meaning.get(name, "")).rstrip(".")
         allowed = f"[{lo * factor:.6g}, {hi * factor:.6g}] (geometry.PARAM_BOUNDS)"

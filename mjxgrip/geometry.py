@@ -140,7 +140,7 @@ PARAM_BOUNDS: dict[str, tuple[float, float]] = {
 }
 
 # field -> (FingerSpec key, SI -> spec unit factor, spec unit)
-_SPEC_KEYS: dict[str, tuple[str, float, str]] = {
+SPEC_KEYS: dict[str, tuple[str, float, str]] = {
     "length": ("length_mm", 1e3, "mm"),
     "width": ("width_mm", 1e3, "mm"),
     "depth": ("depth_mm", 1e3, "mm"),
@@ -163,7 +163,7 @@ _SPEC_KEYS: dict[str, tuple[str, float, str]] = {
 _BOUND_RTOL = 1e-6
 
 
-def _bound_slack(field: str) -> float:
+def bound_slack(field: str) -> float:
     lo, hi = PARAM_BOUNDS[field]
     return _BOUND_RTOL * max(abs(lo), abs(hi))
 
@@ -226,7 +226,7 @@ class FingerParams(NamedTuple):
         eager jnp operation is compiled on its own) and a trace takes them as constants."""
         values = {}
         for field in FINGER_FIELDS:
-            key, factor, _ = _SPEC_KEYS[field]
+            key, factor, _ = SPEC_KEYS[field]
             values[field] = np.asarray(getattr(spec, key) / factor, dtype=np.float32)
         return cls(**values)
 
@@ -242,7 +242,7 @@ class FingerParams(NamedTuple):
         """
         out: dict[str, Any] = {} if cut is None else {"cut": cut}
         for field in FINGER_FIELDS:
-            key, factor, _ = _SPEC_KEYS[field]
+            key, factor, _ = SPEC_KEYS[field]
             value = np.asarray(getattr(self, field), dtype=np.float64) * factor
             # float32 holds ~7 significant digits: report those, not the binary rounding noise.
             rounded = np.vectorize(lambda v: float(f"{v:.7g}"), otypes=[np.float64])(value)
@@ -404,7 +404,7 @@ def finger_sanity(params: FingerParams, cut: str) -> jnp.ndarray:
     for field in FINGER_FIELDS:
         lo, hi = PARAM_BOUNDS[field]
         v = jnp.asarray(getattr(params, field))
-        slack = _bound_slack(field)
+        slack = bound_slack(field)
         ok = ok & jnp.isfinite(v) & (v >= lo - slack) & (v <= hi + slack)
     for cond in _geometric_conditions(params, cut, jnp):
         ok = ok & cond.ok
@@ -412,7 +412,7 @@ def finger_sanity(params: FingerParams, cut: str) -> jnp.ndarray:
 
 
 def _fmt(field: str, value_si: float) -> str:
-    key, factor, unit = _SPEC_KEYS[field]
+    key, factor, unit = SPEC_KEYS[field]
     unit_si = {"mm": "m", "deg": "rad", "N": "N", "": ""}[unit]
     si = f"{value_si:.6g} {unit_si}".rstrip()
     return f"{si} (finger.{key} = {value_si * factor:.6g})"
@@ -458,7 +458,7 @@ def check_finger_params(params: FingerParams, cut: str) -> None:
             )
     for field, v in arrays.items():
         lo, hi = PARAM_BOUNDS[field]
-        bad = (v < lo - _bound_slack(field)) | (v > hi + _bound_slack(field))
+        bad = (v < lo - bound_slack(field)) | (v > hi + bound_slack(field))
         if bad.any():
             idx = tuple(int(i) for i in np.argwhere(bad)[0])
             raise ValueError(

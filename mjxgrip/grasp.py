@@ -34,8 +34,8 @@ import numpy as np
 
 from mjxgrip import geometry
 from mjxgrip import scene as scene_lib
+from mjxgrip._jax import host_jit, map_prefix
 from mjxgrip.config import ConfigError, PartSpec, PerturbSpec, TaskSpec
-from mjxgrip.parallel import host_jit, map_prefix
 
 __all__ = [
     "Status",
@@ -801,6 +801,9 @@ def _in_hand(scene: scene_lib.Scene, task: TaskSpec, qpos: jax.Array) -> jax.Arr
     pos, quat = qpos[..., a : a + 3], qpos[..., a + 3 : a + 7]
     hand_z = task.sim.tip_clearance_mm * 1e-3 + qpos[..., scene.lift_qpos_adr]
     return jnp.stack([pos[..., 0], pos[..., 1], _yaw(quat), pos[..., 2] - hand_z], -1)
+
+
+in_hand = _in_hand  # public: the outcome table of `mjxgrip align` reads it
 
 
 def _finite_part_position(scene: scene_lib.Scene, qpos: jax.Array) -> jax.Array:

@@ -48,18 +48,13 @@ workflow driver.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import io
 import json
 import logging
 import math
-import os
-import tempfile
-import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -67,8 +62,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjxgrip._jax import host_jit, host_keys
+from mjxgrip.cache import load_npz
 from mjxgrip.config import ConfigError, InputError, OptimizeSpec, TaskSpec, task_to_dict
-from mjxgrip.parallel import host_jit, host_keys
+from mjxgrip.files import atomic_write
 
 log = logging.getLogger("mjxgrip")
 
@@ -76,7 +73,6 @@ __all__ = [
     "Objective",
     "OptState",
     "GenerationRecord",
-    "WorkflowResult",
     "FAILED_FITNESS",
     "population_size",
     "bound_transform",
@@ -97,7 +93,6 @@ __all__ = [
     "run_meta",
     "CHECKPOINT_FILE",
     "load_checkpoint",
-    "run_workflow",
 ]
 
 Objective = Callable[[jax.Array, jax.Array], Any]
@@ -670,23 +665,6 @@ def pareto_front(
 # Checkpoints (host side)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write `data` to `path` atomically: a temp file in the same folder, fsync, rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-
-
 def _leaves_with_names(tree) -> tuple[list[str], list[np.ndarray]]:
     flat = jax.tree_util.tree_flatten_with_path(tree)[0]
     return [jax.tree_util.keystr(p) for p, _ in flat], [np.asarray(v) for _, v in flat]
@@ -726,14 +704,12 @@ def save_checkpoint(
     arrays["header"] = np.asarray(json.dumps(header))
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    _atomic_write(Path(path), buf.getvalue())
+    atomic_write(Path(path), buf.getvalue())
 
 
 def _read_checkpoint(path: Path, *, arrays: bool = True) -> tuple[dict[str, Any], dict]:
     """(header, arrays) of a checkpoint; InputError naming the file and the problem (unreadable,
     foreign, truncated or corrupted, another format)."""
-    from mjxgrip.cache import load_npz
-
     out = load_npz(path, "checkpoint", None if arrays else ("header",))
     try:
         header = json.loads(str(out.pop("header")))
@@ -813,51 +789,20 @@ def load_checkpoint(
 
 
 # ---------------------------------------------------------------------------------------------
-# Workflow driver (host side)
-
-
-@dataclasses.dataclass
-class WorkflowResult:
-    """Outcome of `run_workflow` (host arrays).
-
-    Attributes:
-      best_unit: (n,) best design found, unit space.
-      best_fitness: its fitness.
-      state: final `OptState`.
-      history: one `GenerationRecord` (NumPy arrays) per generation.
-      initial: the initial design's evaluation `{"fitness": float, "aux": {...}}`.
-      can_compensate: whether the initial design reaches the target rate (None when the
-        objective reports no `compensation_rate`).
-      pareto: the Pareto front entries (empty when aux lacks `runtime_s`/`compensation_rate`).
-      paths: written files by role (`checkpoint`, `json`, `convergence_png`, `pareto_png`).
-      resumed_from: generation the run resumed from, or None.
-      plots: with `run_workflow(background=...)`, the future of the two PNG plots (its
-        `result()` raises their error); the paths above name them already. Else None.
-    """
-
-    best_unit: np.ndarray
-    best_fitness: float
-    state: OptState
-    history: list[GenerationRecord]
-    initial: dict[str, Any]
-    can_compensate: bool | None
-    pareto: list[dict[str, Any]]
-    paths: dict[str, str]
-    resumed_from: int | None
-    plots: Future | None = None
+# Run records (host side)
 
 
 def _to_host(tree):
     return jax.tree.map(np.asarray, tree)
 
 
-def _jsonable(x):
+def jsonable(x):
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, np.ndarray | np.generic | jax.Array):
-        return _jsonable(np.asarray(x).tolist())
+        return jsonable(np.asarray(x).tolist())
     if isinstance(x, float) and not math.isfinite(x):
         return None  # JSON has no inf/NaN
     return x
@@ -873,7 +818,7 @@ def _path_name(path) -> str:
     return ".".join(parts)
 
 
-def _aux_dict(aux) -> dict[str, np.ndarray]:
+def aux_dict(aux) -> dict[str, np.ndarray]:
     """Flat `{dotted name: host array}` view of an aux pytree (dict, NamedTuple, dataclass)."""
     flat = jax.tree_util.tree_flatten_with_path(aux)[0]
     return {_path_name(p): np.asarray(v) for p, v in flat}
@@ -916,10 +861,10 @@ def check_resumable(path: Path, meta: dict[str, Any]) -> None:
         )
 
 
-def _pareto_entries(history, target_rate) -> tuple[list[dict[str, Any]], dict[str, np.ndarray]]:
+def pareto_entries(history, target_rate) -> tuple[list[dict[str, Any]], dict[str, np.ndarray]]:
     if not history:
         return [], {}
-    aux = [_aux_dict(r.aux) for r in history]
+    aux = [aux_dict(r.aux) for r in history]
     if not all("runtime_s" in a and "compensation_rate" in a for a in aux):
         return [], {}
     runtime = np.concatenate([a["runtime_s"].reshape(-1) for a in aux])
@@ -945,96 +890,6 @@ def _pareto_entries(history, target_rate) -> tuple[list[dict[str, Any]], dict[st
     return entries, {"runtime_s": runtime, "margin": margin, "valid": valid, "front": front}
 
 
-def _png_bytes(fig) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    return buf.getvalue()
-
-
-def _write_plots(plots: dict[Path, Callable[[], bytes]]) -> None:
-    """Render each PNG and write it to its path."""
-    for path, render in plots.items():
-        _atomic_write(path, render())
-
-
-def _plot_convergence(history, population: int) -> bytes:
-    from matplotlib.figure import Figure
-
-    evals = np.array([(int(r.generation) + 1) * population for r in history])
-    best = np.array([float(r.best_fitness) for r in history])
-    fit = [np.where(np.isfinite(r.fitness), r.fitness, np.nan) for r in history]
-    gen_best = np.array([np.nanmin(f) if np.any(np.isfinite(f)) else np.nan for f in fit])
-    gen_median = np.array([np.nanmedian(f) if np.any(np.isfinite(f)) else np.nan for f in fit])
-    sigma = np.array([float(r.sigma) for r in history])
-    fig = Figure(figsize=(7.0, 4.2))
-    ax = fig.add_subplot(1, 1, 1)
-    ax.plot(evals, best, "k-", lw=2, label="best so far")
-    ax.plot(evals, gen_best, "C0.-", lw=1, label="generation best")
-    ax.plot(evals, gen_median, "C1.-", lw=1, label="generation median")
-    finite = np.concatenate([best, gen_best, gen_median])
-    finite = finite[np.isfinite(finite)]
-    if finite.size and finite.min() > 0:
-        ax.set_yscale("log")
-    elif finite.size:
-        ax.set_yscale("symlog", linthresh=max(1e-3, float(np.abs(finite).min()) or 1e-3))
-    ax.set_xlabel("objective evaluations")
-    ax.set_ylabel("objective (lower is better)")
-    ax.grid(True, alpha=0.3)
-    ax2 = ax.twinx()
-    ax2.semilogy(evals, sigma, "C2--", lw=1, label="CMA-ES sigma")
-    ax2.set_ylabel("sigma (normalized units)")
-    lines = ax.get_legend_handles_labels()
-    lines2 = ax2.get_legend_handles_labels()
-    ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], loc="upper right", fontsize=8)
-    ax.set_title("CMA-ES convergence")
-    fig.tight_layout()
-    return _png_bytes(fig)
-
-
-def _plot_pareto(points: dict[str, np.ndarray]) -> bytes:
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(6.0, 4.2))
-    ax = fig.add_subplot(1, 1, 1)
-    rt, mg, valid, front = points["runtime_s"], points["margin"], points["valid"], points["front"]
-    ax.scatter(rt[valid], mg[valid], s=8, c="0.6", label="evaluated designs")
-    if np.any(~valid):
-        ax.scatter(rt[~valid], mg[~valid], s=8, c="C3", marker="x", label="not manufacturable")
-    if front.size:
-        ax.plot(rt[front], mg[front], "C0o-", ms=5, label="Pareto front")
-    ax.axhline(0.0, color="k", lw=0.8, ls=":")
-    ax.set_xlabel("vision runtime per pick (s)")
-    ax.set_ylabel("compensation margin (rate - target)")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("Vision runtime vs compensation margin")
-    fig.tight_layout()
-    return _png_bytes(fig)
-
-
-def _compile_ahead(pool: ThreadPoolExecutor, fn: Any, args: tuple) -> Future | None:
-    """Trace `fn(*args)` here and compile it on `pool` (its compiled code is then what a call of
-    `fn` with such arguments runs); a future, or None where `fn` is no jitted function."""
-    lower = getattr(fn, "lower", None)
-    if lower is None:
-        return None
-    return pool.submit(lower(*args).compile)
-
-
-def _ahead_failed(err: BaseException) -> None:
-    """Log a failed trace or compile ahead: the later call compiles again (and raises)."""
-    log.warning("compiling ahead failed (%s); compiling again where it is used", err)
-
-
-def _trace_ahead(fn: Callable[[], Any]) -> Any:
-    """`fn()` (a trace, returning what to compile ahead), or None after logging its failure."""
-    try:
-        return fn()
-    except Exception as e:
-        _ahead_failed(e)
-        return None
-
-
 @functools.lru_cache(maxsize=16)
 def compiled(evaluate: Objective, spec: OptimizeSpec):
     """(generation step, single evaluation), jitted once per (objective, spec): repeated or
@@ -1045,236 +900,3 @@ def compiled(evaluate: Objective, spec: OptimizeSpec):
     """
     step = jax.jit(functools.partial(generation_step, objective=evaluate, spec=spec))
     return step, jax.jit(functools.partial(call_objective, evaluate))
-
-
-def run_workflow(
-    task: TaskSpec,
-    out_dir: str | Path,
-    *,
-    evaluate: Objective,
-    x0: Any,
-    param_names: Sequence[str] | None = None,
-    resume: bool = False,
-    progress: bool = True,
-    optimize_if_compensates: bool = False,
-    on_generation: Callable[[int, GenerationRecord], None] | None = None,
-    mesh: Any = None,
-    compile_ahead: Sequence[Callable[[], Any]] = (),
-    background: Executor | None = None,
-) -> WorkflowResult:
-    """Evaluate the initial design, optimize with CMA-ES (checkpoint each generation), report.
-
-    Writes into `out_dir`: `checkpoint.npz` (state + history, atomically, every
-    `task.optimize.checkpoint_every` generations and at the end), `optimization.json` (config,
-    initial evaluation, per-generation summary, best design, Pareto front), `convergence.png`,
-    and `pareto.png` when the objective's aux has `runtime_s` and `compensation_rate`.
-
-    Args:
-      task: the task; `task.optimize` gives the CMA-ES settings, `task.align.target_rate` the
-        compensation target.
-      out_dir: report folder (created).
-      evaluate: the batched objective, `evaluate(key, unit_params (pop, n)) -> (fitness, aux)`.
-      x0: (n,) initial design in unit space.
-      param_names: n names for the JSON report (default `p0`, `p1`, ...).
-      resume: continue from `out_dir/checkpoint.npz` if it exists (it must come from the same
-        task and x0; the generation budget may differ). The result equals an uninterrupted run.
-      progress: show a tqdm bar per generation.
-      optimize_if_compensates: optimize even when the initial design already compensates (by
-        default the paper's Fig. 2 stops there).
-      on_generation: called as `on_generation(generation, record)` after each generation's
-        checkpoint (host record).
-      mesh: a `jax.sharding.Mesh` (`parallel.device_mesh`) to shard each generation's
-        population over (`parallel.sharded_generation_step`), also across processes: every
-        process then runs this function (SPMD), process 0 writes the checkpoint and the files,
-        and every process resumes from the same checkpoint. None = one device.
-      compile_ahead: the caller's programs for after the generations, as callables that
-        trace them and return a `jax.stages.Lowered` (e.g. `lambda: jitted.lower(...)`).
-        Where generations are due they run here, before anything is executed; the XLA
-        compiles of what they return run in a background thread while the generations run.
-        An exception in either is logged, not raised (the later call compiles again and
-        raises).
-      background: an executor for the convergence and Pareto plots (host work, about a second
-        on an H100 machine): they are rendered and written there while the caller goes on,
-        and `WorkflowResult.plots` is their future. None: here, before returning.
-
-    Every trace runs on this thread, before the first execution: tracing a MuJoCo Warp
-    rollout loads and defines Warp kernels, and a trace in a thread beside a running Warp
-    launch crashed the process (a segfault in the launch, H100, 2026-12-17).
-
-    The initial evaluation and the generation step are traced here, one after the other, and
-    compiled side by side in two threads (one XLA compile keeps about one core busy).
-
-    Returns:
-      `WorkflowResult`.
-
-    Raises:
-      ValueError / ConfigError: bad x0 or a checkpoint from another run.
-    """
-    from tqdm.auto import tqdm
-
-    spec = task.optimize
-    out = Path(out_dir)
-    x0 = np.asarray(x0, np.float32)
-    if x0.ndim != 1:
-        raise ValueError(f"x0 must have shape (n,), got {x0.shape}")
-    num_dims = x0.shape[0]
-    names = list(param_names) if param_names is not None else [f"p{i}" for i in range(num_dims)]
-    if len(names) != num_dims:
-        raise ValueError(f"param_names has {len(names)} names for {num_dims} parameters")
-    pop = population_size(spec, num_dims)
-    out.mkdir(parents=True, exist_ok=True)
-    target = task.align.target_rate
-    ckpt = out / CHECKPOINT_FILE
-    meta = run_meta(task, x0, names)
-    paths = {"checkpoint": str(ckpt)}
-
-    key, eval_key0 = run_keys(spec.seed)
-    state = init_state(key, x0, spec=spec)
-    if mesh is None:
-        step, evaluate_once = compiled(evaluate, spec)
-        save, load, primary, host = save_checkpoint, load_checkpoint, True, _to_host
-    else:
-        from mjxgrip import parallel
-
-        step, evaluate_once = parallel.sharded_compiled(evaluate, spec, mesh)
-        save = parallel.save_checkpoint_primary
-        load = functools.partial(parallel.load_checkpoint_all, mesh=mesh)
-        primary, host = parallel.is_primary(), parallel.to_host
-    state_shape, record_shape = jax.eval_shape(step, key, state)
-
-    history: list[GenerationRecord] = []
-    resumed_from = None
-    if resume and ckpt.exists():
-        check_resumable(ckpt, meta)
-        state, history, _ = load(ckpt, state_template=state_shape, record_template=record_shape)
-        resumed_from = int(host(state.generation))
-
-    start = int(host(state.generation))
-    # Initial design, with generation 0's evaluation key (common random numbers with it).
-    init_args = (eval_key0, jax.device_put(x0[None, :]))
-    pool = ThreadPoolExecutor(2, thread_name_prefix="mjxgrip-compile")
-    init_ready = _compile_ahead(pool, evaluate_once, init_args)
-    step_ready = _compile_ahead(pool, step, (key, state)) if start < spec.num_generations else None
-    lowered = [_trace_ahead(fn) for fn in compile_ahead] if start < spec.num_generations else []
-    try:
-        if init_ready is not None:
-            init_ready.result()
-        init_fit, init_aux = evaluate_once(*init_args)
-        init_aux = _aux_dict(host(init_aux))
-        initial = {
-            "fitness": float(np.asarray(init_fit)[0]),
-            "aux": {k: v[0] for k, v in init_aux.items()},
-        }
-        can_compensate = None
-        if "compensation_rate" in init_aux:
-            can_compensate = bool(init_aux["compensation_rate"][0] >= target)
-
-        skip = can_compensate is True and not optimize_if_compensates
-        stop = start if skip else max(start, spec.num_generations)
-        during = []
-        if stop > start:
-            if step_ready is not None:
-                step_ready.result()
-            during = [pool.submit(low.compile) for low in lowered if low is not None]
-        bar = tqdm(
-            total=stop, initial=start, desc="CMA-ES", unit="gen", disable=not (progress and primary)
-        )
-        timing = []
-        with bar:
-            # One generation ahead: generation g + 1 is dispatched before generation g's record
-            # is saved and reported, so the device runs on while the host does that.
-            t0 = time.perf_counter()
-            ahead = step(key, state) if stop > start else None
-            for gen in range(start, stop):
-                state, record = ahead
-                record = host(record)
-                ahead = step(key, state) if gen + 1 < stop else None
-                now = time.perf_counter()
-                timing.append(now - t0)
-                t0 = now
-                history.append(record)
-                last = gen + 1 == stop
-                if spec.checkpoint_every and ((gen + 1) % spec.checkpoint_every == 0 or last):
-                    save(ckpt, state, history, meta=meta)
-                bar.set_postfix(
-                    best=f"{float(record.best_fitness):.4g}", sigma=f"{float(record.sigma):.3g}"
-                )
-                bar.update(1)
-                if on_generation is not None:
-                    on_generation(gen, record)
-        for f in during:
-            if (err := f.exception()) is not None:
-                _ahead_failed(err)
-    finally:
-        # an unused compile (the initial design compensated) finishes in the background
-        pool.shutdown(wait=False, cancel_futures=True)
-
-    state = host(state)
-    pareto, points = _pareto_entries(history, target)
-    plots = {}
-    if history and primary:
-        plots[out / "convergence.png"] = functools.partial(_plot_convergence, history, pop)
-        paths["convergence_png"] = str(out / "convergence.png")
-    if points and primary:
-        plots[out / "pareto.png"] = functools.partial(_plot_pareto, points)
-        paths["pareto_png"] = str(out / "pareto.png")
-    plotted = None
-    if background is not None and plots:
-        plotted = background.submit(_write_plots, plots)
-    else:
-        _write_plots(plots)
-    best_unit = np.asarray(state.best_unit) if history else x0
-    best_fitness = float(state.best_fitness) if history else initial["fitness"]
-    if history and np.isfinite(initial["fitness"]) and not best_fitness <= initial["fitness"]:
-        # the initial design is a candidate too: never report one worse than where we started
-        best_unit, best_fitness = x0, initial["fitness"]
-    report = {
-        "config": task_to_dict(task),
-        "param_names": names,
-        "x0_unit": x0,
-        "population": pop,
-        "initial": initial,
-        "target_rate": target,
-        "can_compensate_initially": can_compensate,
-        "optimized": not skip,
-        "resumed_from_generation": resumed_from,
-        "num_evals": int(state.num_evals),
-        "best": {"unit_params": best_unit, "fitness": best_fitness},
-        "generations": [
-            {
-                "generation": int(r.generation),
-                "best_fitness_so_far": float(r.best_fitness),
-                "generation_best": float(
-                    np.nanmin(np.where(np.isfinite(r.fitness), r.fitness, np.nan))
-                )
-                if np.any(np.isfinite(r.fitness))
-                else None,
-                "generation_median": float(
-                    np.nanmedian(np.where(np.isfinite(r.fitness), r.fitness, np.nan))
-                )
-                if np.any(np.isfinite(r.fitness))
-                else None,
-                "num_failed": int(np.sum(~np.isfinite(r.fitness))),
-                "sigma": float(r.sigma),
-                "mean_unit": r.mean_unit,
-            }
-            for r in history
-        ],
-        "pareto_front": pareto,
-        "timing": {"generation_s_this_session": timing},
-    }
-    if primary:
-        _atomic_write(out / "optimization.json", json.dumps(_jsonable(report), indent=1).encode())
-    paths["json"] = str(out / "optimization.json")
-    return WorkflowResult(
-        best_unit=best_unit,
-        best_fitness=best_fitness,
-        state=state,
-        history=history,
-        initial=initial,
-        can_compensate=can_compensate,
-        pareto=pareto,
-        paths=paths,
-        resumed_from=resumed_from,
-        plots=plotted,
-    )

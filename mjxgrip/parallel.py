@@ -69,9 +69,13 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from mjxgrip import grasp, optimize
+from mjxgrip._jax import host_device, host_jit, host_keys, is_key, map_prefix, to_host
 from mjxgrip.config import ConfigError, OptimizeSpec, ParallelSpec
+from mjxgrip.files import atomic_write
 
 __all__ = [
     "BATCH_AXIS",
@@ -89,6 +93,7 @@ __all__ = [
     "to_host",
     "host_device",
     "host_jit",
+    "host_keys",
     "sharded_generation_step",
     "sharded_compiled",
     "map_prefix",
@@ -379,8 +384,6 @@ def is_primary() -> bool:
 def barrier(name: str) -> None:
     """Wait until every process reaches the barrier `name` (a no-op for one process)."""
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
         multihost_utils.sync_global_devices(name)
 
 
@@ -436,16 +439,6 @@ def _num_shards(mesh: Mesh) -> int:
     if BATCH_AXIS not in mesh.shape:
         raise ValueError(f"mesh axes {tuple(mesh.shape)} have no {BATCH_AXIS!r} axis")
     return int(mesh.shape[BATCH_AXIS])
-
-
-def map_prefix(fn: Callable[[Any, Any], Any], axes: Any, arg: Any) -> Any:
-    """Apply `fn(axis, leaf)` to every leaf of `arg` under the in_axes prefix tree `axes`."""
-    return jax.tree.map(
-        lambda a, sub: jax.tree.map(lambda x: fn(a, x), sub),
-        axes,
-        arg,
-        is_leaf=lambda x: x is None,
-    )
 
 
 def pad_batch(tree: Any, multiple: int) -> tuple[Any, int]:
@@ -608,8 +601,6 @@ def sharded_simulate_mjx(
     Returns:
       Snapshots with leading shape (D, P), sharded over the designs. Jit at the caller.
     """
-    from mjxgrip import grasp
-
     perts = jnp.asarray(perturbations, jnp.float32)
     pert_axis = 0 if perts.ndim == 3 else None
 
@@ -621,10 +612,6 @@ def sharded_simulate_mjx(
 
 # ---------------------------------------------------------------------------------------------
 # Replicated state across processes
-
-
-def _is_key(x) -> bool:
-    return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
 def replicate(tree: Any, mesh: Mesh) -> Any:
@@ -641,7 +628,7 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
             return x
         if isinstance(x, jax.Array) and x.sharding == sharding:
             return x
-        if _is_key(x):
+        if is_key(x):
             impl = jax.random.key_impl(x)
             return jax.random.wrap_key_data(put(jax.random.key_data(x)), impl=impl)
         if isinstance(x, jax.Array) and not x.addressable_shards:
@@ -655,75 +642,6 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
         return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
 
     return jax.tree.map(put, tree)
-
-
-def host_device() -> jax.Device:
-    """This process's own CPU device (in a run over several processes, `jax.devices("cpu")[0]`
-    is process 0's): where host-side JAX runs."""
-    return jax.local_devices(backend="cpu")[0]
-
-
-def host_jit(fn: Callable, **jit_kwargs) -> Callable:
-    """`fn` jitted (`jax.jit(fn, **jit_kwargs)`) and run on the CPU device, with NumPy results:
-    for host-side code (the C engine, reports) that would otherwise run jnp op by op, one
-    compile per operation (slow, and on a GPU machine it would also move the data there).
-    The arguments (but the `static_argnums` and `static_argnames`) are put on the CPU device
-    explicitly, so that a caller under `jax.transfer_guard("disallow")` may pass host data. It
-    runs on this process's own CPU device (`host_device`): in a run over several processes,
-    every process may call it."""
-    jitted = jax.jit(fn, **jit_kwargs)
-    static = jit_kwargs.get("static_argnums", ())
-    static = {static} if isinstance(static, int) else set(static)
-    names = jit_kwargs.get("static_argnames", ())
-    names = {names} if isinstance(names, str) else set(names)
-
-    @functools.wraps(fn)
-    def run(*args, **kwargs):
-        cpu = host_device()
-        args = tuple(a if i in static else jax.device_put(a, cpu) for i, a in enumerate(args))
-        kwargs = {k: v if k in names else jax.device_put(v, cpu) for k, v in kwargs.items()}
-        with jax.default_device(cpu):
-            return jax.tree.map(np.asarray, jitted(*args, **kwargs))
-
-    return run
-
-
-@functools.cache
-def _key_data_program(fn: Callable[..., Any]) -> Callable[[tuple], Any]:
-    return host_jit(lambda args: jax.tree.map(jax.random.key_data, fn(*args)), static_argnums=0)
-
-
-def host_keys(fn: Callable[..., Any], *args: Any) -> Any:
-    """`fn(*args)`, PRNG keys (any pytree of key arrays) made from hashable host arguments
-    (seeds, counts, tags), computed in one CPU program and put on the default device.
-
-    The same bits as calling `fn(*args)` directly; but op by op its key operations are eager
-    device programs, and on a GPU each is compiled on its own (tens of milliseconds each,
-    on the critical path of a run's start). Compiled once per `fn` and `args`.
-    """
-    data = _key_data_program(fn)(tuple(args))
-    return jax.tree.map(lambda d: jax.random.wrap_key_data(jax.device_put(d)), data)
-
-
-def to_host(tree: Any) -> Any:
-    """Host (NumPy) copies of every array, also of global arrays spanning several processes.
-
-    A replicated array is read from a local shard; an array sharded over processes is
-    all-gathered (a collective: then every process must call `to_host` on it).
-    """
-
-    def get(x):
-        if _is_key(x):
-            return get(jax.random.key_data(x))
-        if isinstance(x, jax.Array) and not x.is_fully_addressable:
-            if x.is_fully_replicated:
-                return np.asarray(x.addressable_data(0))
-            from jax.experimental import multihost_utils
-
-            return np.asarray(multihost_utils.process_allgather(x, tiled=True))
-        return np.asarray(x)
-
-    return jax.tree.map(get, tree)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -788,8 +706,6 @@ def sharded_generation_step(
 
 @functools.lru_cache(maxsize=16)
 def _jitted_step(objective: ShardedObjective, spec: OptimizeSpec, rep: NamedSharding):
-    from mjxgrip import optimize
-
     return jax.jit(
         functools.partial(optimize.generation_step, objective=objective, spec=spec),
         out_shardings=rep,
@@ -803,8 +719,6 @@ def sharded_compiled(
     """`optimize.compiled` with the population sharded over `mesh`: `(step, evaluate_once)`,
     both taking host or replicated inputs and returning replicated outputs (SPMD over all
     processes of the mesh)."""
-    from mjxgrip import optimize
-
     sharded = ShardedObjective(objective, mesh)
     rep = NamedSharding(mesh, PartitionSpec())
     once = jax.jit(functools.partial(optimize.call_objective, sharded), out_shardings=rep)
@@ -825,8 +739,6 @@ def save_checkpoint_primary(
     Returns:
       True on the process that wrote the file.
     """
-    from mjxgrip import optimize
-
     state_h = to_host(state)
     history_h = [to_host(r) for r in history]
     wrote = False
@@ -851,14 +763,10 @@ def load_checkpoint_all(
       ValueError: as `optimize.load_checkpoint`; AssertionError: processes read different
         generations (no shared file system, or a file replaced mid-resume).
     """
-    from mjxgrip import optimize
-
     state, history, meta = optimize.load_checkpoint(
         path, state_template=state_template, record_template=record_template
     )
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
         multihost_utils.assert_equal(
             np.asarray([int(np.asarray(state.generation)), len(history)], np.int64),
             f"processes loaded different checkpoints from {path}",
@@ -928,8 +836,6 @@ def gather_records(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """
     if jax.process_count() == 1:
         return list(records)
-    from jax.experimental import multihost_utils
-
     data = np.frombuffer(json.dumps(list(records)).encode(), np.uint8)
     sizes = np.asarray(multihost_utils.process_allgather(np.asarray([data.size], np.int64)))
     buf = np.zeros(int(sizes.max()), np.uint8)
@@ -967,8 +873,6 @@ def merge_jsonl(paths: Sequence[str | Path], out: str | Path) -> int:
         message names the file and line.
       FileNotFoundError: a missing input file.
     """
-    from mjxgrip.optimize import _atomic_write
-
     merged = []
     for path in paths:
         path = Path(path)
@@ -988,7 +892,7 @@ def merge_jsonl(paths: Sequence[str | Path], out: str | Path) -> int:
                 )
             rec.setdefault("source", path.name)
             merged.append(rec)
-    _atomic_write(Path(out), "".join(json.dumps(r) + "\n" for r in merged).encode())
+    atomic_write(Path(out), "".join(json.dumps(r) + "\n" for r in merged).encode())
     return len(merged)
 
 

@@ -45,8 +45,8 @@ import mujoco
 import numpy as np
 
 from mjxgrip import geometry
+from mjxgrip._jax import host_jit
 from mjxgrip.config import JAW_SERVO_KP_N_M, JAW_SERVO_KV_N_S_M, ConfigError, FingerSpec, TaskSpec
-from mjxgrip.parallel import host_jit
 
 __all__ = [
     "Scene",

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from mjxgrip.config import TaskSpec
-from mjxgrip.vision.camera import _matrices_from_spec
+from mjxgrip.vision.camera import matrices_from_spec
 from mjxgrip.vision.render import part_hulls
 
 _SUPER = 4  # supersampling factor of the polygon fill (anti-aliasing)
@@ -27,7 +27,7 @@ def outline_polygons(task: TaskSpec, pose) -> list[np.ndarray]:
     """Pixel polygons (M, 2) [u, v] of the part's pieces at pose [x_m, y_m, theta_rad]: the
     convex hull of each convex piece's projected vertices (a convex solid projects to the hull of
     its projected vertices)."""
-    k, r, t = _matrices_from_spec(task.vision)
+    k, r, t = matrices_from_spec(task.vision)
     x, y, th = (float(v) for v in pose)
     c, s = math.cos(th), math.sin(th)
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

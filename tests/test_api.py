@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjxgrip import api, config, optimize, vision, workflow
+from mjxgrip import align, api, config, optimize, pipeline, schedule, vision, workflow
 
 DEG = math.pi / 180
 
@@ -80,6 +80,19 @@ def test_evaluate_batch_shapes_finite_and_one_trace(task, ctx, evaluate, traced)
     # simulation failures are counted, and the task's own V finger hardly has any
     fail = np.asarray(m.sim_failure_rate)
     assert np.all((fail >= 0) & (fail <= 1)) and fail[0] < 0.02
+
+
+def test_explicit_context_gives_the_compatibility_path_bits(task, ctx):
+    """`evaluate_batch(key, design, ctx)` (the context from `prepare`) and the compatibility
+    form `evaluate_batch(key, design, task=task)` give the same bits for the same key."""
+    d = _designs(task, [0.0, 3.0], [2.0, 6.0])
+    key = jax.random.key(3)
+    explicit = jax.jit(lambda k, x: api.evaluate_batch(k, x, api.prepare(task)))(key, d)
+    compat = jax.jit(lambda k, x: api.evaluate_batch(k, x, task=task))(key, d)
+    for a, b in zip(jax.tree.leaves(explicit), jax.tree.leaves(compat), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(TypeError, match="not both"):
+        api.evaluate_batch(key, d, ctx, task=task)
 
 
 def test_first_evaluation_of_a_task_inside_jit(task, ctx):
@@ -185,7 +198,7 @@ def test_search_ranges_bound_every_candidate_and_keep_the_initial_design(task):
 def test_bad_search_ranges_name_the_field(ranges, match, tmp_path):
     with pytest.raises(config.ConfigError, match=match):
         t = config.load_task(None, [f"optimize.finger_ranges={ranges}"])
-        workflow.run(t, tmp_path, progress=False)  # refused before the task's preparation
+        pipeline.run(t, tmp_path, progress=False)  # refused before the task's preparation
     assert not any(tmp_path.iterdir())
 
 
@@ -193,7 +206,7 @@ def test_gc_deferred_freezes_and_restores_only_its_own():
     """Collection off in the block, on (with the heap frozen) after `started()`, and the
     caller's own settings (collection off, objects frozen) left as they were."""
     assert gc.isenabled() and gc.get_freeze_count() == 0
-    with workflow._gc_deferred() as started:
+    with schedule.gc_deferred() as started:
         assert not gc.isenabled()
         started()
         assert gc.isenabled() and gc.get_freeze_count() > 0
@@ -203,7 +216,7 @@ def test_gc_deferred_freezes_and_restores_only_its_own():
     gc.freeze()
     frozen = gc.get_freeze_count()  # it falls as frozen objects are freed
     try:
-        with workflow._gc_deferred() as started:
+        with schedule.gc_deferred() as started:
             started()
             assert not gc.isenabled() and 0 < gc.get_freeze_count() <= frozen
         assert not gc.isenabled() and 0 < gc.get_freeze_count() <= frozen
@@ -221,8 +234,8 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
         optimize=dataclasses.replace(task.optimize, num_generations=3, population=6),
     )
     # The figure threads get host data only and make no implicit transfer: on a GPU a program
-    # they ran would share the stream of the main thread's MuJoCo Warp calls (_figure_job)
-    jobs, figure_job = [], workflow._figure_job
+    # they ran would share the stream of the main thread's MuJoCo Warp calls (schedule.figure_job)
+    jobs, figure_job = [], schedule.figure_job
 
     def host_only_job(seconds, name, fn, *args):
         assert not any(isinstance(x, jax.Array) for x in jax.tree.leaves(args)), name
@@ -230,16 +243,16 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
         with jax.transfer_guard("disallow"):
             return figure_job(seconds, name, fn, *args)
 
-    monkeypatch.setattr(workflow, "_figure_job", host_only_job)
+    monkeypatch.setattr(schedule, "figure_job", host_only_job)
     # garbage collection is deferred from the start to the first generation's end
-    gc_on, task_context = [], api.task_context
+    gc_on, prepare = [], api.prepare
 
     def recorded_context(*a, **k):
         gc_on.append(("context", gc.isenabled()))
-        return task_context(*a, **k)
+        return prepare(*a, **k)
 
-    monkeypatch.setattr(api, "task_context", recorded_context)
-    rep = workflow.run(
+    monkeypatch.setattr(api, "prepare", recorded_context)
+    rep = pipeline.run(
         t, tmp_path, progress=False, on_generation=lambda g, r: gc_on.append((g, gc.isenabled()))
     )
     first = [g for g, _ in gc_on].index(0)
@@ -301,12 +314,10 @@ def test_workflow_flat_coarse_design_cannot_compensate_and_is_improved(task, tmp
     # process (nothing in memory) whose own runtime measurement would give another line: it
     # continues with the run folder's vision state
     assert (tmp_path / "vision_state.npz").stat().st_size > 0
-    api._vision_state.cache_clear()
-    api._task_context.cache_clear()
-    api._PINNED.clear()
+    # (nothing is held in memory between runs: each run prepares its own context)
     other = vision.RuntimeModel(jnp.float32(1.0), jnp.float32(1.0), "another measurement")
     monkeypatch.setattr(api, "_runtime_model", lambda _task, **_: other)
-    rep2 = workflow.run(t, tmp_path, progress=False, resume=True)
+    rep2 = pipeline.run(t, tmp_path, progress=False, resume=True)
     assert rep2["vision_state"]["source"] == "run folder"
     assert rep2["vision_state"]["runtime_model"] == rep["vision_state"]["runtime_model"]
     assert rep2["final"]["design"] == rep["final"]["design"]
@@ -319,7 +330,7 @@ _MAIN_THREAD_COMPILES = r"""
 import json, sys, threading
 import jax
 from jax import monitoring
-from mjxgrip import config, workflow
+from mjxgrip import config, pipeline
 
 seen = []
 
@@ -334,7 +345,7 @@ def on_compile(event, duration, fun_name="", **_):
 
 monitoring.register_event_duration_secs_listener(on_compile)
 task = config.load_task("smoke", ["optimize.num_generations=1"])
-rep = workflow.run(task, sys.argv[1], progress=False, preset_given=True, optimize_always=True)
+rep = pipeline.run(task, sys.argv[1], progress=False, preset_given=True, optimize_always=True)
 print("RESULT " + json.dumps({
     "compiles": seen,
     "optimized": rep["decision"]["optimized"],
@@ -491,18 +502,19 @@ def test_runtime_model_is_measured_on_the_chosen_matcher(task):
         assert icpt >= 0 and slope >= 0 and icpt + 36 * slope > 0  # matching takes time
 
 
-def test_task_context_builds_the_scene_beside_the_vision_state(task, monkeypatch):
-    """The vision state is computed in its own thread while the scene is built, and an error
-    in the scene is raised at once, not after the vision state."""
+def test_prepare_builds_the_scene_beside_the_vision_state(task, monkeypatch):
+    """With the pipeline's `submit` (`schedule.thread_submit`), `api.prepare` computes the vision
+    state in its own thread while the scene is built, and an error in the scene is raised at
+    once, not after the vision state."""
     import threading
     import time
 
     from mjxgrip import scene as scene_lib
 
-    api._task_context.cache_clear()
+    submit = schedule.thread_submit("mjxgrip-vision")
     started, release, seen = threading.Event(), threading.Event(), {}
 
-    def slow_vision(vtask):
+    def slow_vision(vtask, **_):
         seen["vision_thread"] = threading.current_thread().name
         started.set()
         release.wait(60.0)
@@ -514,14 +526,13 @@ def test_task_context_builds_the_scene_beside_the_vision_state(task, monkeypatch
         return build_scene(t, *a, **k)
 
     build_scene = scene_lib.build_scene
-    monkeypatch.setattr(api, "_vision_state", slow_vision)
+    monkeypatch.setattr(api, "vision_state_for", slow_vision)
     monkeypatch.setattr(scene_lib, "build_scene", scene_while_vision_runs)
     try:
-        c = api.task_context(task)
+        c = api.prepare(task, submit=submit)
         assert seen == {"vision_thread": "mjxgrip-vision", "vision_running": True}
         assert (c.table, c.runtime_model, c.vision_source) == ("table", "model", {"source": "test"})
 
-        api._task_context.cache_clear()
         release.clear()
 
         def broken_scene(*a, **k):
@@ -530,11 +541,10 @@ def test_task_context_builds_the_scene_beside_the_vision_state(task, monkeypatch
         monkeypatch.setattr(scene_lib, "build_scene", broken_scene)
         t0 = time.perf_counter()
         with pytest.raises(config.ConfigError, match="finger.length"):
-            api.task_context(task)
+            api.prepare(task, submit=submit)
         assert time.perf_counter() - t0 < 30.0  # not the vision state's 60 s
     finally:
         release.set()
-        api._task_context.cache_clear()
 
 
 @pytest.mark.parametrize(
@@ -564,7 +574,7 @@ def test_align_refuses_parts_the_open_jaws_cannot_clear(
         "smoke", ['part.kind="mesh"', f'part.path="{path}"', f'part.units="{units}"']
     )
     with pytest.raises(config.ConfigError, match=match):
-        api.align_report(task, tmp_path / "out", progress=False)
+        align.align_report(task, tmp_path / "out", progress=False)
     assert not (tmp_path / "out" / "metrics.json").exists()
     with pytest.raises(config.ConfigError, match=match):
         api.check_design(api.initial_design(task), task)
@@ -589,12 +599,12 @@ def test_align_notes_a_detected_symmetry_that_the_key_lacks(tmp_path):
     task = config.load_task("smoke", ['part.kind="mesh"', f'part.path="{path}"'])
     part = geometry.load_part(task.part)
     with pytest.warns(UserWarning, match=r"looks 'axial' .* part.symmetry = 'none'"):
-        rep = api.symmetry_report(task, part)
+        rep = align.symmetry_report(task, part)
     assert rep["detected"] == "axial" and "part.symmetry = 'axial'" in rep["note"]
     axial = config.load_task(
         "smoke", ['part.kind="mesh"', f'part.path="{path}"', 'part.symmetry="axial"']
     )
-    rep = api.symmetry_report(axial, part)  # no warning: warnings are errors in the tests
+    rep = align.symmetry_report(axial, part)  # no warning: warnings are errors in the tests
     assert "note" not in rep
 
 
@@ -621,9 +631,9 @@ def test_check_design_rejects_leaves_evaluate_batch_cannot_take(task, field, val
 def test_perturb_mode_uniform_is_refused_not_ignored(task, tmp_path):
     t = dataclasses.replace(task, perturb=dataclasses.replace(task.perturb, mode="uniform"))
     with pytest.raises(config.ConfigError, match=r"perturb.mode = 'uniform' .* mjxgrip align"):
-        api.align_report(t, tmp_path / "a", progress=False)
+        align.align_report(t, tmp_path / "a", progress=False)
     with pytest.raises(config.ConfigError, match=r"perturb.mode = 'uniform' .* mjxgrip run"):
-        workflow.run(t, tmp_path / "r", progress=False)
+        pipeline.run(t, tmp_path / "r", progress=False)
     with pytest.raises(config.ConfigError, match=r"perturb.mode = 'uniform' .* evaluate_batch"):
         api.task_context(t)
     assert not (tmp_path / "a").exists() and not (tmp_path / "r").exists()

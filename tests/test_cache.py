@@ -11,7 +11,7 @@ import pytest
 
 from mjxgrip import api, cache, config
 
-STATE = api._vision_state.__wrapped__  # uncached in memory: every call goes to the disk cache
+STATE = api.vision_state_for  # uncached in memory: every call goes to the disk cache
 
 
 @pytest.fixture
@@ -22,7 +22,7 @@ def folder(tmp_path, monkeypatch):
 
 @pytest.fixture(scope="module")
 def vtask():
-    vt = api._vision_key(config.load_task("smoke"))  # 6 scenes: the cache, not the table, counts
+    vt = api.vision_key(config.load_task("smoke"))  # 6 scenes: the cache, not the table, counts
     return dataclasses.replace(vt, align=dataclasses.replace(vt.align, num_vision_scenes=6))
 
 
@@ -58,9 +58,9 @@ def test_other_vision_settings_miss(folder, vtask):
     fewer = dataclasses.replace(vtask, align=dataclasses.replace(vtask.align, num_vision_scenes=5))
     assert cache.load_vision_state(fewer) is None
     # the finger and the target rate are not part of the vision task: same entry
-    assert api._vision_key(
+    assert api.vision_key(
         config.load_task("smoke", ["finger.cutdepth_mm=3.0", "align.target_rate=0.9"])
-    ) == api._vision_key(config.load_task("smoke"))
+    ) == api.vision_key(config.load_task("smoke"))
 
 
 def test_unusable_entries_are_computed_again(folder, vtask, caplog):

@@ -157,7 +157,7 @@ def _run_checkpoint(task, path):
     """A checkpoint as `mjxgrip run` writes it for `task` (its generation 0 state)."""
     init = mjxgrip.initial_design(task)
     x0 = workflow.design_to_unit(init, task)
-    names = [n for n, _, _ in workflow._space(task)]
+    names = [n for n, _, _ in workflow.space(task)]
     state = optimize.init_state(jax.random.key(0), x0, spec=task.optimize)
     optimize.save_checkpoint(path, state, [], meta=optimize.run_meta(task, x0, names))
 

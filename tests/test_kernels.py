@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
 from mjxgrip.kernels import ncc, pyramid
 from mjxgrip.kernels.ncc import ncc_flops, next_fast_len
 

@@ -20,7 +20,7 @@ from cma.transformations import BoxConstraintsLinQuadTransformation
 from jax import monitoring
 
 from mjxgrip import optimize as mo
-from mjxgrip import parallel
+from mjxgrip import parallel, pipeline
 from mjxgrip.config import AlignSpec, ConfigError, OptimizeSpec, TaskSpec
 
 # ---------------------------------------------------------------------------------------------
@@ -405,7 +405,9 @@ class _Interrupt(Exception):
 
 def test_workflow_resume_equals_uninterrupted(tmp_path):
     task = _task()
-    full = mo.run_workflow(task, tmp_path / "a", evaluate=_design_problem, x0=X0_3, progress=False)
+    full = pipeline.optimize_task(
+        task, tmp_path / "a", evaluate=_design_problem, x0=X0_3, progress=False
+    )
     assert full.can_compensate is False and full.resumed_from is None
     assert full.best_fitness < full.initial["fitness"]  # the optimizer improves the design
     assert len(full.history) == 6 and int(full.state.generation) == 6
@@ -415,7 +417,7 @@ def test_workflow_resume_equals_uninterrupted(tmp_path):
             raise _Interrupt
 
     with pytest.raises(_Interrupt):
-        mo.run_workflow(
+        pipeline.optimize_task(
             task,
             tmp_path / "b",
             evaluate=_design_problem,
@@ -424,7 +426,7 @@ def test_workflow_resume_equals_uninterrupted(tmp_path):
             on_generation=interrupt,
         )
     seen = []
-    resumed = mo.run_workflow(
+    resumed = pipeline.optimize_task(
         task,
         tmp_path / "b",
         evaluate=_design_problem,
@@ -455,7 +457,7 @@ def test_workflow_resume_equals_uninterrupted(tmp_path):
         assert Path(full.paths[role]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # a checkpoint from another task is refused
     with pytest.raises(ConfigError, match=r"differs in \['optimize.seed'\]"):
-        mo.run_workflow(
+        pipeline.optimize_task(
             _task(seed=1),
             tmp_path / "b",
             evaluate=_design_problem,
@@ -485,10 +487,10 @@ class _HeldExecutor(Executor):
 
 
 def test_workflow_renders_its_plots_in_the_background(tmp_path):
-    """With `background`, run_workflow returns before its two plots are rendered (the
+    """With `background`, optimize_task returns before its two plots are rendered (the
     re-selection runs meanwhile in `mjxgrip run`); their future writes them."""
     held = _HeldExecutor()
-    res = mo.run_workflow(
+    res = pipeline.optimize_task(
         _task(), tmp_path, evaluate=_design_problem, x0=X0_3, progress=False, background=held
     )
     plots = [Path(res.paths[role]) for role in ("convergence_png", "pareto_png")]
@@ -540,7 +542,7 @@ def test_run_keys_on_the_host_equal_the_eager_ones():
 
 def test_workflow_stops_when_the_initial_design_compensates(tmp_path):
     x0 = np.array([0.1, 0.9, 0.7], np.float32)  # fine vision, strong fingers
-    res = mo.run_workflow(_task(), tmp_path, evaluate=_design_problem, x0=x0, progress=False)
+    res = pipeline.optimize_task(_task(), tmp_path, evaluate=_design_problem, x0=x0, progress=False)
     assert res.can_compensate is True and res.history == []
     assert res.initial["aux"]["compensation_rate"] >= 0.95
     assert json.loads((tmp_path / "optimization.json").read_text())["optimized"] is False
@@ -573,7 +575,7 @@ def test_workflow_compiles_ahead_once_each(tmp_path, caplog):
     monitoring.register_event_duration_secs_listener(on_compile)
     try:
         with caplog.at_level(logging.WARNING):
-            res = mo.run_workflow(
+            res = pipeline.optimize_task(
                 _task(num_generations=2),
                 tmp_path,
                 evaluate=objective,
@@ -601,7 +603,7 @@ def _bowl(key, unit):
 def test_forced_optimization_never_reports_worse_than_the_start(tmp_path):
     # Started at the optimum, one generation samples only worse candidates: the result is x0.
     x0 = np.full((3,), 0.5, np.float32)
-    res = mo.run_workflow(
+    res = pipeline.optimize_task(
         _task(num_generations=1),
         tmp_path,
         evaluate=_bowl,
@@ -645,7 +647,7 @@ def test_bad_inputs_give_clear_errors(tmp_path):
         with pytest.raises(ConfigError, match=field):
             OptimizeSpec(**kw)
     with pytest.raises(ValueError, match="param_names"):
-        mo.run_workflow(
+        pipeline.optimize_task(
             _task(), tmp_path / "x", evaluate=_design_problem, x0=X0_3, param_names=["a"]
         )
     assert not (tmp_path / "x").exists()

@@ -168,7 +168,7 @@ def child_distributed(port: int, pid: int, folder: str) -> dict:
     from jax.sharding import NamedSharding
     from jax.sharding import PartitionSpec as P
 
-    from mjxgrip import config, optimize, parallel
+    from mjxgrip import config, optimize, parallel, pipeline
 
     folder = Path(folder)
     spec = config.ParallelSpec(
@@ -243,7 +243,7 @@ def child_distributed(port: int, pid: int, folder: str) -> dict:
         s, _ = plain(root, s)
     out["cma_rel_diff_vs_local"] = _rel_diff(straight, s)
     out["best_fitness"] = float(straight.best_fitness)
-    # the workflow's optimizer (optimize.run_workflow) on the 2-process mesh: interrupted after
+    # the workflow's optimizer (pipeline.optimize_task) on the 2-process mesh: interrupted after
     # 2 generations and resumed to 3 == 3 straight == 3 on this process's own device
     wtask = config.TaskSpec(optimize=dataclasses.replace(ospec, num_generations=3))
     x0 = np.full((4,), 0.5, np.float32)
@@ -252,7 +252,7 @@ def child_distributed(port: int, pid: int, folder: str) -> dict:
         t = dataclasses.replace(
             wtask, optimize=dataclasses.replace(wtask.optimize, num_generations=gens)
         )
-        res = optimize.run_workflow(
+        res = pipeline.optimize_task(
             t, folder / sub, evaluate=_objective, x0=x0, resume=resume, progress=False, mesh=mesh
         )
         return res

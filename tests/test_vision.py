@@ -18,9 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from mjxgrip.kernels.ncc import ncc_direct, ncc_fft
 
 from mjxgrip.config import ConfigError, TaskSpec, VisionSpec, load_task
+from mjxgrip.kernels.ncc import ncc_direct, ncc_fft
 from mjxgrip.vision import (
     bank_for_step,
     build_template_bank,
@@ -52,7 +52,7 @@ from mjxgrip.vision import (
     table_to_pixel,
     template_angles,
 )
-from mjxgrip.vision.camera import _matrices_from_spec
+from mjxgrip.vision.camera import matrices_from_spec
 from mjxgrip.vision.match import crop_search
 from mjxgrip.vision.report import measure_runtime
 from mjxgrip.vision.verdict import (
@@ -196,10 +196,10 @@ def test_rasterizer_coverage_area_and_shadow():
     from mjxgrip.vision.report import _outline_polygons
 
     top = dataclasses.replace(TASK, vision=spec)
-    k, r, t = _matrices_from_spec(spec)
-    from mjxgrip.vision.render import _part_geometry_np
+    k, r, t = matrices_from_spec(spec)
+    from mjxgrip.vision.render import part_geometry_np
 
-    g = _part_geometry_np(top.part)
+    g = part_geometry_np(top.part)
     v = g["vertices"][0]
     v = v[v[:, 2] > 1e-4]  # top face: the silhouette of a camera above the part
     c, s = math.cos(0.35), math.sin(0.35)
@@ -522,7 +522,7 @@ def _look_at(base: VisionSpec, tilt_x, tilt_y, yaw, dist_m) -> VisionSpec:
     s = dataclasses.replace(
         base, camera_tilt_x_deg=tilt_x, camera_tilt_y_deg=tilt_y, camera_yaw_deg=yaw
     )
-    _, r, _ = _matrices_from_spec(s)
+    _, r, _ = matrices_from_spec(s)
     c = -dist_m * r[2]  # on the optical axis through the table origin
     return dataclasses.replace(
         s, camera_x_mm=c[0] * 1e3, camera_y_mm=c[1] * 1e3, camera_height_mm=c[2] * 1e3

@@ -79,7 +79,7 @@ def _rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
-def _matrices_from_spec(spec: VisionSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def matrices_from_spec(spec: VisionSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     k = np.array([[spec.fx_px, 0, spec.cx_px], [0, spec.fy_px, spec.cy_px], [0, 0, 1.0]])
     r_cw = (
         _rot_z(math.radians(spec.camera_yaw_deg))
@@ -114,7 +114,7 @@ def camera_from_spec(spec: VisionSpec, *, check: bool = True) -> Camera:
       ConfigError: the camera is below the table, looks away from it, or the part region is not
         inside the image.
     """
-    k, r, t = _matrices_from_spec(spec)
+    k, r, t = matrices_from_spec(spec)
     if check:
         check_camera_sees(spec)
     return camera_from_matrices(k, r, t, spec.image_width_px, spec.image_height_px)
@@ -192,7 +192,7 @@ def table_to_pixel(
 
 def mm_per_px(spec: VisionSpec) -> float:
     """Nominal table-plane pixel size in mm at the image centre (host-side, for layouts)."""
-    k, r, t = _matrices_from_spec(spec)
+    k, r, t = matrices_from_spec(spec)
     c = -r.T @ t
     d = r.T @ np.linalg.solve(k, [spec.cx_px, spec.cy_px, 1.0])
     d2 = r.T @ np.linalg.solve(k, [spec.cx_px + 1.0, spec.cy_px, 1.0])
@@ -207,7 +207,7 @@ def check_camera_sees(spec: VisionSpec, *, radius_m: float = 0.0, height_m: floa
     The region is the rectangle +-pose_x_mm, +-pose_y_mm around the table origin, grown by
     `radius_m` (the part's footprint), at heights 0..height_m.
     """
-    k, r, t = _matrices_from_spec(spec)
+    k, r, t = matrices_from_spec(spec)
     c = -r.T @ t
     axis = r[2]  # optical axis in world coordinates
     where = (

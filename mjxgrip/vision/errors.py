@@ -18,16 +18,16 @@ import numpy as np
 
 from mjxgrip.config import TaskSpec
 from mjxgrip.vision.match import (
-    _vertex3,
     angle_peaks,
     check_images,
     match_exhaustive,
     match_templates,
+    vertex3,
     wrap_angle,
 )
 from mjxgrip.vision.render import render_scenes
 from mjxgrip.vision.templates import (
-    _COUNT_TOL,
+    COUNT_TOL,
     TemplateBank,
     build_template_bank,
     is_periodic,
@@ -169,10 +169,10 @@ def _fine_grid(fine_step: float, range_rad: float, max_step: float) -> np.ndarra
 
 def table_peaks(bank, images: jax.Array, *, batch_size: int = 16) -> tuple[jax.Array, jax.Array]:
     """Per-angle peaks (S, N) and positions (S, N, 2) of all templates of `bank`, in chunks."""
-    from mjxgrip.vision.match import _chunked
+    from mjxgrip.vision.match import chunked
 
     images = check_images(images, bank.camera.height, bank.camera.width)
-    return _chunked(lambda x: angle_peaks(bank, x), images, batch_size)
+    return chunked(lambda x: angle_peaks(bank, x), images, batch_size)
 
 
 def table_inputs(
@@ -243,7 +243,7 @@ def _template_selection(table: VisionTable, step: jax.Array):
     k = jnp.round(a / step)
     f_idx = jnp.arange(nf)
     if table.periodic:
-        num = jnp.ceil(2 * jnp.pi / step - _COUNT_TOL)
+        num = jnp.ceil(2 * jnp.pi / step - COUNT_TOL)
 
         def fine_of(kk):
             exists = (kk >= 0) & (kk < num)
@@ -253,7 +253,7 @@ def _template_selection(table: VisionTable, step: jax.Array):
             return jnp.mod(kk, num)
 
     else:
-        kmax = jnp.floor(table.range_rad / (2 * step) + 0.5 + _COUNT_TOL)
+        kmax = jnp.floor(table.range_rad / (2 * step) + 0.5 + COUNT_TOL)
         f0 = jnp.round(-a[0] / fine)
 
         def fine_of(kk):
@@ -304,7 +304,7 @@ def errors_for_step(
         if refine:
             dth = jnp.where(
                 ok,
-                _vertex3(
+                vertex3(
                     scores[fm],
                     scores[f],
                     scores[fp],

@@ -184,7 +184,7 @@ def angle_peaks(
     return peak, _positions_to_table(bank, pos)
 
 
-def _vertex3(sm, s0, sp, hm, hp):
+def vertex3(sm, s0, sp, hm, hp):
     """Vertex (relative to the middle abscissa) of the parabola through (-hm, sm), (0, s0),
     (hp, sp), clipped to [-hm / 2, hp / 2]; 0 when not a maximum."""
     a = (hp * (sm - s0) + hm * (sp - s0)) / (hm * hp * (hm + hp))
@@ -233,7 +233,7 @@ def select_pose(
     ok = has_m & has_p & (hm > 0) & (hp > 0)
     dth = jnp.where(
         ok,
-        _vertex3(scores[km], s0, scores[kp], jnp.where(ok, hm, 1.0), jnp.where(ok, hp, 1.0)),
+        vertex3(scores[km], s0, scores[kp], jnp.where(ok, hm, 1.0), jnp.where(ok, hp, 1.0)),
         0.0,
     )
     theta = th0 + dth
@@ -244,7 +244,7 @@ def select_pose(
     return pose, pose_t, s0, k
 
 
-def _chunked(fn, images: jax.Array, batch_size: int):
+def chunked(fn, images: jax.Array, batch_size: int):
     """Apply fn (batch -> pytree with leading batch axis) in chunks of batch_size images."""
     b = images.shape[0]
     if b <= batch_size:
@@ -271,7 +271,7 @@ def match_exhaustive(bank: TemplateBank, images: jax.Array, *, batch_size: int =
         sel = jax.vmap(lambda s, p: select_pose(s, p, bank.angles, periodic=bank.periodic))
         return Detection(*sel(peak, xy))
 
-    return _chunked(run, images, batch_size)
+    return chunked(run, images, batch_size)
 
 
 def fine_window(bank: TemplateBank, fine_window_deg: float) -> int:
@@ -347,7 +347,7 @@ def match_pyramid(
 
         return Detection(*jax.vmap(pick)(crop_peak, xy, idx))
 
-    return _chunked(run, images, batch_size)
+    return chunked(run, images, batch_size)
 
 
 def _select3(sc, xy0, ang, valid, periodic):
@@ -357,7 +357,7 @@ def _select3(sc, xy0, ang, valid, periodic):
     hp = wrap_angle(ang[2] - th0) if periodic else ang[2] - th0
     ok = valid[0] & valid[2] & (hm > 0) & (hp > 0)
     dth = jnp.where(
-        ok, _vertex3(sc[0], sc[1], sc[2], jnp.where(ok, hm, 1.0), jnp.where(ok, hp, 1.0)), 0.0
+        ok, vertex3(sc[0], sc[1], sc[2], jnp.where(ok, hm, 1.0), jnp.where(ok, hp, 1.0)), 0.0
     )
     theta = th0 + dth
     if periodic:
@@ -422,7 +422,7 @@ def refine_poses(
     """
     import optax
 
-    from mjxgrip.vision.render import _blur, part_coverage, part_geometry
+    from mjxgrip.vision.render import blur, part_coverage, part_geometry
 
     spec = task.vision
     steps = spec.refine_steps if num_steps is None else num_steps
@@ -455,7 +455,7 @@ def refine_poses(
         def loss(q):
             pose = pose0 + q * scale
             cov = part_coverage(geom, cam, pose, origin, (ts, ts))
-            t = _blur(cov, spec.blur_sigma_px, rb) * (spec.part_intensity - spec.background_mean)
+            t = blur(cov, spec.blur_sigma_px, rb) * (spec.part_intensity - spec.background_mean)
             tm = disc * (t - jnp.sum(disc * t) / jnp.sum(disc))
             return -jnp.sum(tm * pm) / (jnp.sqrt(jnp.sum(tm * tm)) + 1e-12) / pnorm
 
@@ -480,7 +480,7 @@ def refine_poses(
 # Host-level entry point for user images
 
 
-def _validate_host_images(images, height: int, width: int) -> np.ndarray:
+def validate_host_images(images, height: int, width: int) -> np.ndarray:
     """Full validation of user images (host-side): dtype, shape, empty, finite, range."""
     if isinstance(images, jax.Array):
         if images.dtype != jnp.float32:
@@ -500,7 +500,7 @@ def _validate_host_images(images, height: int, width: int) -> np.ndarray:
 
 _LOCATORS: dict = {}
 _VERIFY_BANKS: dict = {}
-_THRESHOLDS: dict = {}
+THRESHOLDS: dict = {}
 
 
 def _locator(task: TaskSpec):
@@ -543,7 +543,7 @@ def locate_poses(
     from mjxgrip.vision.verdict import calibrate_verdict, verify_bank
 
     spec = task.vision
-    images = _validate_host_images(images, spec.image_height_px, spec.image_width_px)
+    images = validate_host_images(images, spec.image_height_px, spec.image_width_px)
     if bank is None:
         bank = build_template_bank(task)
     if fine_bank is None and spec.verify_step_deg > 0:
@@ -553,10 +553,10 @@ def locate_poses(
     fn = _locator(task)
     cal_key = (task, bank.num_templates, bank.step_rad)
     if thresholds is None:
-        thresholds = _THRESHOLDS.get(cal_key)
+        thresholds = THRESHOLDS.get(cal_key)
     if thresholds is None:
         inf = jnp.float32(jnp.inf)
-        thresholds = _THRESHOLDS[cal_key] = calibrate_verdict(
+        thresholds = THRESHOLDS[cal_key] = calibrate_verdict(
             jax.random.key(spec.seed), task, lambda x: fn(bank, fine_bank, x, inf, inf)
         )
     smin = jnp.float32(thresholds.score_min)

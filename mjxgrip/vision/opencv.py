@@ -102,7 +102,7 @@ def _peak(r: np.ndarray) -> tuple[float, float, float]:
     return s0, iu + du, iv + dv
 
 
-def _vertex3(sm, s0, sp, hm, hp):
+def vertex3(sm, s0, sp, hm, hp):
     a = (hp * (sm - s0) + hm * (sp - s0)) / (hm * hp * (hm + hp))
     b = ((sp - s0) - a * hp * hp) / hp
     if a >= 0:
@@ -143,7 +143,7 @@ def _select(cb: OpenCVBank, scores: np.ndarray, pos: np.ndarray):
     hm = _wrap(th0 - cb.angles[km]) if cb.periodic else th0 - cb.angles[km]
     hp = _wrap(cb.angles[kp] - th0) if cb.periodic else cb.angles[kp] - th0
     ok = ok and np.isfinite(scores[km]) and np.isfinite(scores[kp]) and hm > 0 and hp > 0
-    dth = _vertex3(scores[km], scores[k], scores[kp], hm, hp) if ok else 0.0
+    dth = vertex3(scores[km], scores[k], scores[kp], hm, hp) if ok else 0.0
     x, y = _to_table(cb, pos[k, 0], pos[k, 1])
     th, tht = th0 + dth, th0
     if cb.periodic:

@@ -107,7 +107,7 @@ def part_hulls(part: PartSpec) -> tuple:
 
 
 @functools.lru_cache(maxsize=16)
-def _part_geometry_np(part: PartSpec) -> dict:
+def part_geometry_np(part: PartSpec) -> dict:
     hulls = [_hull_arrays(h) for h in part_hulls(part)]
     nv = max(len(h["vertices"]) for h in hulls)
     nf = max(len(h["normals"]) for h in hulls)
@@ -133,7 +133,7 @@ def _part_geometry_np(part: PartSpec) -> dict:
 
 def part_geometry(part: PartSpec) -> PartGeometry:
     """The part's hull arrays (host-side, cached per spec) as a `PartGeometry` of JAX arrays."""
-    a = _part_geometry_np(part)
+    a = part_geometry_np(part)
     return PartGeometry(
         vertices=jnp.asarray(a["vertices"], jnp.float32),
         normals=jnp.asarray(a["normals"], jnp.float32),
@@ -245,7 +245,7 @@ class SceneLayout:
     blur_radius: int
 
 
-def _light_position(spec: VisionSpec) -> np.ndarray:
+def light_position_from_spec(spec: VisionSpec) -> np.ndarray:
     return 1e-3 * np.array(
         [
             spec.camera_x_mm + spec.light_x_mm,
@@ -259,17 +259,17 @@ def scene_layout(task: TaskSpec) -> SceneLayout:
     """Window and kernel sizes of the task's scenes (host-side; raises `ConfigError` when the
     camera cannot see the part region or the light is not above the part)."""
     spec = task.vision
-    g = _part_geometry_np(task.part)
-    from mjxgrip.vision.camera import _matrices_from_spec, check_camera_sees
+    g = part_geometry_np(task.part)
+    from mjxgrip.vision.camera import check_camera_sees, matrices_from_spec
 
     check_camera_sees(spec, radius_m=g["radius_m"], height_m=g["height_m"])
-    light = _light_position(spec)
+    light = light_position_from_spec(spec)
     if light[2] <= g["height_m"] + 1e-3:
         raise ConfigError(
             f"vision.light_z_mm = {spec.light_z_mm:g}: the light must be above the part "
             f"(at {light[2] * 1e3:.1f} mm it is not)"
         )
-    k, r, t = _matrices_from_spec(spec)
+    k, r, t = matrices_from_spec(spec)
     # Extent of part + shadow over the pose range: project a ring at the part's radius, grown by
     # the shadow's reach, at both heights, for the corners of the pose range.
     reach = (
@@ -357,7 +357,7 @@ def background_image(spec: VisionSpec) -> np.ndarray:
     return _load_background(spec.background_path, spec.image_width_px, spec.image_height_px)
 
 
-def _blur(img: jax.Array, sigma: float, radius: int) -> jax.Array:
+def blur(img: jax.Array, sigma: float, radius: int) -> jax.Array:
     if radius == 0 or sigma <= 0:
         return img
     x = np.arange(-radius, radius + 1)
@@ -415,7 +415,7 @@ def _render_one(key, pose, background, geom, camera, light, spec: VisionSpec, la
     win = win * (1.0 - spec.shadow_strength * sh)
     win = win * (1.0 - cov) + spec.part_intensity * cov
     img = jax.lax.dynamic_update_slice(bg, win, (origin[1], origin[0]))
-    img = _blur(img, spec.blur_sigma_px, layout.blur_radius)
+    img = blur(img, spec.blur_sigma_px, layout.blur_radius)
     gain = 1.0 + spec.gain_std * jax.random.normal(k_gain, (), jnp.float32)
     offset = spec.offset_std * jax.random.normal(k_off, (), jnp.float32)
     img = img * gain + offset
@@ -450,7 +450,7 @@ def render_scenes(
     layout = scene_layout(task)
     geom = part_geometry(task.part)
     camera = camera_from_spec(spec, check=False)
-    light = jnp.asarray(_light_position(spec), jnp.float32)
+    light = jnp.asarray(light_position_from_spec(spec), jnp.float32)
     k_pose, k_scene = jax.random.split(key)
     if poses is None:
         poses = sample_poses(k_pose, spec, num_scenes, start_index=start_index)

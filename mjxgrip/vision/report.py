@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjxgrip import figures
 from mjxgrip.config import InputError, TaskSpec, task_to_dict
 from mjxgrip.kernels.ncc import ncc_flops
 from mjxgrip.vision.errors import (
@@ -28,7 +29,7 @@ from mjxgrip.vision.errors import (
     render_scene_set,
     runtime_model_to_dict,
 )
-from mjxgrip.vision.match import _validate_host_images, locate_poses, match_templates
+from mjxgrip.vision.match import locate_poses, match_templates, validate_host_images
 from mjxgrip.vision.opencv import opencv_bank, opencv_match
 from mjxgrip.vision.templates import build_template_bank, match_layout
 
@@ -187,11 +188,11 @@ def _outline_polygons(task: TaskSpec, pose) -> list[np.ndarray]:
     """Image outlines (list of (M, 2) float arrays) of the part's hulls at a pose."""
     import cv2
 
-    from mjxgrip.vision.camera import _matrices_from_spec
-    from mjxgrip.vision.render import _part_geometry_np
+    from mjxgrip.vision.camera import matrices_from_spec
+    from mjxgrip.vision.render import part_geometry_np
 
-    g = _part_geometry_np(task.part)
-    k, r, t = _matrices_from_spec(task.vision)
+    g = part_geometry_np(task.part)
+    k, r, t = matrices_from_spec(task.vision)
     c, s = math.cos(pose[2]), math.sin(pose[2])
     rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
     polys = []
@@ -229,68 +230,43 @@ def draw_detections(
 
 
 def _fig3(path: Path, rows: list[dict], runtime: dict) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Fig. 3 of `mjxgrip vision` (`figures.fig3`): the matchers' runtimes and the angle-error
+    stds against the rotation step, gross failure rates beside them."""
     steps = [r["step_deg"] for r in rows]
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
-    ax.set_xlabel("rotation quantization [deg]")
-    ax.set_ylabel("runtime per image [ms]")
+    runtimes = []
     if "jax_s" in runtime:
-        ax.plot(
-            steps,
-            [1e3 * t for t in runtime["jax_s"]],
-            "o-",
-            color="tab:blue",
-            label=f"runtime JAX ({runtime['device']})",
-        )
+        values = [1e3 * t for t in runtime["jax_s"]]
+        runtimes.append((values, "o-", "tab:blue", f"runtime JAX ({runtime['device']})"))
     if "opencv_s" in runtime:
-        ax.plot(
-            steps,
-            [1e3 * t for t in runtime["opencv_s"]],
-            "s--",
-            color="tab:cyan",
-            label=f"runtime OpenCV ({runtime['cpu_count']} threads)",
-        )
-    ax.set_yscale("log")
-    ax2 = ax.twinx()
-    ax2.set_ylabel("std of angle error [deg]")
-    ax2.plot(
+        values = [1e3 * t for t in runtime["opencv_s"]]
+        label = f"runtime OpenCV ({runtime['cpu_count']} threads)"
+        runtimes.append((values, "s--", "tab:cyan", label))
+    figures.fig3(
+        path,
         steps,
-        [r["std_theta_deg"] for r in rows],
-        "^-",
-        color="tab:red",
-        label="angle-error std (refined)",
+        runtimes=runtimes,
+        angle_stds=[
+            ([r["std_theta_deg"] for r in rows], "^-", "tab:red", "angle-error std (refined)"),
+            (
+                [r["std_theta_template_deg"] for r in rows],
+                "v:",
+                "tab:orange",
+                "angle-error std (template angle)",
+            ),
+            ([s / math.sqrt(12) for s in steps], "-", "0.6", "step / sqrt(12)"),
+        ],
+        xlabel="rotation quantization [deg]",
+        runtime_label="runtime per image [ms]",
+        angle_label="std of angle error [deg]",
+        title=f"{runtime['method']} matcher: runtime and angle error vs quantization",
+        runtime_scale="log",
+        # gross failures are excluded from the stds: show their rate beside them
+        notes=[
+            (f"{100 * r['gross_rate']:.1f}% gross", r["step_deg"], r["std_theta_deg"])
+            for r in rows
+            if r["gross_rate"] > 0
+        ],
     )
-    ax2.plot(
-        steps,
-        [r["std_theta_template_deg"] for r in rows],
-        "v:",
-        color="tab:orange",
-        label="angle-error std (template angle)",
-    )
-    ax2.plot(
-        steps, [s / math.sqrt(12) for s in steps], "-", color="0.6", lw=0.8, label="step / sqrt(12)"
-    )
-    for r in rows:  # gross failures are excluded from the stds: show their rate beside them
-        if r["gross_rate"] > 0:
-            ax2.annotate(
-                f"{100 * r['gross_rate']:.1f}% gross",
-                (r["step_deg"], r["std_theta_deg"]),
-                textcoords="offset points",
-                xytext=(4, -10),
-                fontsize=6,
-                color="tab:red",
-            )
-    h1, l1 = ax.get_legend_handles_labels()
-    h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper center")
-    ax.set_title(f"{runtime['method']} matcher: runtime and angle error vs quantization")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
 
 
 def vision_report(task: TaskSpec, out_dir: Path, *, progress: bool = True) -> dict:
@@ -449,7 +425,7 @@ def read_image(image_path: str, task: TaskSpec) -> np.ndarray:
         )
     scale = 65535.0 if raw.dtype == np.uint16 else 255.0
     img = raw.astype(np.float32) / scale
-    return _validate_host_images(img, h, w)
+    return validate_host_images(img, h, w)
 
 
 def _finite(x: float) -> float | None:
@@ -473,14 +449,14 @@ def locate_report(image_path: str, task: TaskSpec, out_dir: Path) -> dict:
     """
     import cv2
 
-    from mjxgrip.vision.match import _THRESHOLDS
+    from mjxgrip.vision.match import THRESHOLDS
     from mjxgrip.vision.verdict import VERDICTS
 
     p = Path(image_path)
     img = read_image(image_path, task)
     bank = build_template_bank(task)
     det = locate_poses(task, img, bank=bank)
-    thresholds = _THRESHOLDS[(task, bank.num_templates, bank.step_rad)]
+    thresholds = THRESHOLDS[(task, bank.num_templates, bank.step_rad)]
     verdict = VERDICTS[int(det.verdict[0])]
     pose = np.asarray(det.pose[0], float)
     out_dir = Path(out_dir)

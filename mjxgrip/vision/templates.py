@@ -24,13 +24,13 @@ import numpy as np
 from mjxgrip.config import ConfigError, TaskSpec
 from mjxgrip.kernels.ncc import NCCTemplates, next_fast_len, prepare_templates
 from mjxgrip.kernels.pyramid import pyr_down_levels
-from mjxgrip.vision.camera import Camera, _matrices_from_spec, camera_from_spec
+from mjxgrip.vision.camera import Camera, camera_from_spec, matrices_from_spec
 from mjxgrip.vision.render import (
-    _blur,
-    _light_position,
-    _part_geometry_np,
+    blur,
+    light_position_from_spec,
     part_coverage,
     part_geometry,
+    part_geometry_np,
     scene_layout,
 )
 
@@ -49,7 +49,7 @@ __all__ = [
 _TWO_PI = 2.0 * math.pi
 # A step that divides the range up to this fraction of a step counts as dividing it exactly
 # (float32 traced steps: 2 pi / radians(2.5) = 144.00001).
-_COUNT_TOL = 1e-4
+COUNT_TOL = 1e-4
 
 
 def is_periodic(range_rad: float) -> bool:
@@ -62,9 +62,9 @@ def template_angles(theta_step_rad: float, range_rad: float) -> np.ndarray:
     if not (theta_step_rad > 0 and math.isfinite(theta_step_rad)):
         raise ValueError(f"theta_step_rad = {theta_step_rad!r} must be a positive number")
     if is_periodic(range_rad):
-        n = int(math.ceil(_TWO_PI / theta_step_rad - _COUNT_TOL))
+        n = int(math.ceil(_TWO_PI / theta_step_rad - COUNT_TOL))
         return np.arange(n) * theta_step_rad
-    k = int(math.floor(range_rad / (2 * theta_step_rad) + 0.5 + _COUNT_TOL))
+    k = int(math.floor(range_rad / (2 * theta_step_rad) + 0.5 + COUNT_TOL))
     return np.arange(-k, k + 1) * theta_step_rad
 
 
@@ -72,8 +72,8 @@ def num_templates_for_step(theta_step_rad: jax.Array, range_rad: float) -> jax.A
     """Number of templates (float32, jnp; traceable in `theta_step_rad`) for a step and range."""
     step = jnp.asarray(theta_step_rad, jnp.float32)
     if is_periodic(range_rad):
-        return jnp.ceil(_TWO_PI / step - _COUNT_TOL)
-    return 2.0 * jnp.floor(range_rad / (2.0 * step) + 0.5 + _COUNT_TOL) + 1.0
+        return jnp.ceil(_TWO_PI / step - COUNT_TOL)
+    return 2.0 * jnp.floor(range_rad / (2.0 * step) + 0.5 + COUNT_TOL) + 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,8 +107,8 @@ def _down_size(n: int, levels: int) -> int:
 
 def _ref_height(task: TaskSpec) -> float:
     """Length-weighted mean height of the silhouette edges of the part at the nominal pose."""
-    g = _part_geometry_np(task.part)
-    k, r, t = _matrices_from_spec(task.vision)
+    g = part_geometry_np(task.part)
+    k, r, t = matrices_from_spec(task.vision)
     c = -r.T @ t
     total, acc = 0.0, 0.0
     for th in np.linspace(0, _TWO_PI, 24, endpoint=False):
@@ -135,8 +135,8 @@ def match_layout(task: TaskSpec) -> MatchLayout:
     """The static matcher layout of a task (raises `ConfigError` if the search does not fit)."""
     spec = task.vision
     scene_layout(task)  # camera / light checks
-    g = _part_geometry_np(task.part)
-    k, r, t = _matrices_from_spec(spec)
+    g = part_geometry_np(task.part)
+    k, r, t = matrices_from_spec(spec)
     z_ref = _ref_height(task)
 
     def proj(p):
@@ -251,7 +251,7 @@ def _render_templates(task: TaskSpec, angles: jax.Array, layout: MatchLayout):
     geom = part_geometry(task.part)
     camera = camera_from_spec(spec, check=False)
     ts = layout.template_size
-    k, r, t = _matrices_from_spec(spec)
+    k, r, t = matrices_from_spec(spec)
     pc = np.array([0.0, 0.0, layout.ref_height_m]) @ r.T + t
     ref0 = (pc @ k.T)[:2] / pc[2]
     origin = jnp.asarray(np.round(ref0 - np.asarray(layout.ref_offset)), jnp.float32)
@@ -260,7 +260,7 @@ def _render_templates(task: TaskSpec, angles: jax.Array, layout: MatchLayout):
         pose = jnp.stack([jnp.zeros_like(theta), jnp.zeros_like(theta), theta])
         cov = part_coverage(geom, camera, pose, origin, (ts, ts))
         img = spec.background_mean + (spec.part_intensity - spec.background_mean) * cov
-        return _blur(img, spec.blur_sigma_px, int(math.ceil(3 * spec.blur_sigma_px))), cov
+        return blur(img, spec.blur_sigma_px, int(math.ceil(3 * spec.blur_sigma_px))), cov
 
     return jax.vmap(one)(angles)
 
@@ -347,7 +347,7 @@ def build_template_bank(
 
 def light_position(task: TaskSpec) -> np.ndarray:
     """The point light's position (3,) in metres (host-side)."""
-    return _light_position(task.vision)
+    return light_position_from_spec(task.vision)
 
 
 def take_templates(bank: TemplateBank, index, *, step_rad: float) -> TemplateBank:

@@ -148,10 +148,10 @@ def verify_bank(task: TaskSpec) -> TemplateBank:
 def highpass(image: jax.Array) -> jax.Array:
     """image (H, W) minus its Gaussian blur of `HIGHPASS_SIGMA_PX`: the outline's step edges stay,
     smooth table texture (blotches that correlate with a blurred part) goes."""
-    from mjxgrip.vision.render import _blur
+    from mjxgrip.vision.render import blur
 
     r = int(math.ceil(3 * HIGHPASS_SIGMA_PX))
-    return image - _blur(image, HIGHPASS_SIGMA_PX, r)
+    return image - blur(image, HIGHPASS_SIGMA_PX, r)
 
 
 def _hypotheses(fine: TemplateBank, theta: jax.Array, offsets: jax.Array, half: int):
@@ -271,7 +271,7 @@ def part_free_images(key: jax.Array, task: TaskSpec, num_images: int) -> jax.Arr
     "image"); "grey" a uniform table; "noise" a uniform table with pixel noise of std up to
     max(8 noise_std, 0.05). All are blurred like the scenes, with their gain, offset and noise.
     """
-    from mjxgrip.vision.render import _blur, background_image
+    from mjxgrip.vision.render import background_image, blur
 
     spec = task.vision
     h, w = spec.image_height_px, spec.image_width_px
@@ -305,7 +305,7 @@ def part_free_images(key: jax.Array, task: TaskSpec, num_images: int) -> jax.Arr
         noisy = flat + sigma * jax.random.normal(k_grain, (h, w), jnp.float32)
         kind = jnp.mod(i, 4)
         img = jnp.where(kind < 2, tex, jnp.where(kind == 2, flat, noisy))
-        img = _blur(img, spec.blur_sigma_px, radius)
+        img = blur(img, spec.blur_sigma_px, radius)
         gain = 1.0 + spec.gain_std * jax.random.normal(k_gain, (), jnp.float32)
         offset = spec.offset_std * jax.random.normal(k_off, (), jnp.float32)
         img = img * gain + offset + spec.noise_std * jax.random.normal(k_noise, (h, w))
@@ -397,7 +397,7 @@ def locate_images(
       A `Detection` with `alt_score`, `margin`, `flipped` and `verdict` (B,) set; with
       verification, `pose_template` and `index` refer to the fine bank.
     """
-    from mjxgrip.vision.match import _chunked, check_images, match_templates, refine_poses
+    from mjxgrip.vision.match import check_images, chunked, match_templates, refine_poses
 
     spec = task.vision
     images = check_images(images, bank.camera.height, bank.camera.width)
@@ -433,4 +433,4 @@ def locate_images(
             det = det._replace(pose=refine_poses(task, bank, x, det.pose))
         return det._replace(verdict=decide_verdict(det.score, det.margin, score_min, margin_min))
 
-    return _chunked(run, images, spec.batch_size)
+    return chunked(run, images, spec.batch_size)
