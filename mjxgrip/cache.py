@@ -102,7 +102,7 @@ def _file_digest(path: str) -> str:
 
 def vision_key(vtask: Any) -> tuple[str, dict[str, Any]]:
     """(digest, what it is made of) of a vision task's cache entry on this machine."""
-    import cv2
+    import cv2  # optional dependency
 
     import mjxgrip
 

@@ -100,7 +100,7 @@ def cmd_align(args) -> int:
 
 
 def cmd_vision(args) -> int:
-    from mjxgrip.vision import vision_report
+    from mjxgrip.vision import vision_report  # heavy: lazy (`--help` stays fast)
 
     task = _task(args)
     check_writable_dir(args.out, "--out")
@@ -123,7 +123,7 @@ The JSON (stdout and OUT/<stem>_locate.json) holds the verdict, pose, scores and
 
 
 def cmd_locate(args) -> int:
-    from mjxgrip.vision import locate_report
+    from mjxgrip.vision import locate_report  # heavy: lazy (`--help` stays fast)
 
     task = _task(args)
     if not Path(args.image).is_file():
@@ -135,7 +135,7 @@ def cmd_locate(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from mjxgrip.vision import calibrate_cli
+    from mjxgrip.vision import calibrate_cli  # heavy: lazy (`--help` stays fast)
 
     try:
         cols, rows = (int(v) for v in args.board.lower().split("x"))
@@ -152,8 +152,8 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from mjxgrip.cache import enable_compilation_cache
-    from mjxgrip.parallel import initialize_distributed
+    from mjxgrip.cache import enable_compilation_cache  # heavy: lazy (`--help` stays fast)
+    from mjxgrip.parallel import initialize_distributed  # heavy: lazy (`--help` stays fast)
     from mjxgrip.pipeline import run  # heavy: lazy (jax, mujoco; `--help` stays fast)
 
     task = _task(args)
@@ -174,7 +174,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_config(args) -> int:
-    from mjxgrip.configdoc import task_to_toml
+    from mjxgrip.configdoc import task_to_toml  # heavy: lazy (`--help` stays fast)
 
     sys.stdout.write(task_to_toml(_task(args)))
     return 0

@@ -1004,7 +1004,7 @@ SYMMETRY_MAX_ORDER = 24
 
 
 def _manifold(mesh: trimesh.Trimesh):
-    import manifold3d
+    import manifold3d  # optional dependency
 
     return manifold3d.Manifold(
         mesh=manifold3d.Mesh(
@@ -1097,7 +1097,7 @@ def load_part(
         hull = _reduce_hull(mesh.vertices, spec.max_hull_vertices)
         return Part(mesh, (hull,), name, _volume_deviation((hull,), mesh))
 
-    import coacd
+    import coacd  # optional dependency
 
     options = {**COACD_DEFAULTS, **(coacd_options or {})}
     coacd.set_log_level("error")

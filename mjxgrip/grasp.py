@@ -396,7 +396,7 @@ def simulate_c(
       C MuJoCo (a short `time_hold`: a SIM_FAILURE in `classify`); its warning is not printed
       (`c_warnings`), and any other C warning is raised as a RuntimeWarning.
     """
-    from mujoco import rollout
+    from mujoco import rollout  # heavy: lazy
 
     params = jax.tree_util.tree_map(np.asarray, params)
     num_designs = int(np.shape(params.length)[0])
@@ -476,7 +476,7 @@ def put_model(model: mujoco.MjModel, impl: str, device: Any = None) -> Any:
     iteration caps reached are not printed: the caps (`opt.iterations`, `opt.ls_iterations`) are
     deliberate settings, as in C MuJoCo, which counts them silently. Buffer overflows (contacts,
     constraint rows) still print."""
-    from mujoco import mjx
+    from mujoco import mjx  # heavy: lazy
 
     mx = mjx.put_model(model, impl=impl, device=device)
     if impl == "warp":
@@ -489,7 +489,7 @@ def put_model(model: mujoco.MjModel, impl: str, device: Any = None) -> Any:
 def warp_warn_mask() -> int:
     """MuJoCo Warp's `opt.warn_overflow` bits kept by `put_model`: all but the solver's
     iteration caps."""
-    from mujoco.mjx.third_party.mujoco_warp import OverflowType as O  # noqa: N814
+    from mujoco.mjx.third_party.mujoco_warp import OverflowType as O  # noqa: N814  # heavy: lazy
 
     return int(~(O.ITERATIONS | O.LS_ITERATIONS))
 
@@ -513,7 +513,7 @@ def limit_warp_graph_cache(limit: int = WARP_GRAPH_CACHE) -> int:
     Returns:
       the number of FFI calls limited.
     """
-    from mujoco.mjx.warp import ffi
+    from mujoco.mjx.warp import ffi  # heavy: lazy
 
     registry = getattr(ffi, "_JAX_CALLABLE_VARIADIC_TUPLE_REGISTRY", {})
     for call in registry.values():
@@ -528,7 +528,7 @@ def make_template_data(model: mujoco.MjModel, impl: str, num_rollouts: int) -> A
     builds its data from the C MjModel."""
     if impl != "warp":
         return None
-    from mujoco import mjx
+    from mujoco import mjx  # heavy: lazy
 
     return mjx.make_data(
         model, impl="warp", naconmax=WARP_CONTACTS_PER_WORLD * num_rollouts, njmax=WARP_NJMAX
@@ -563,7 +563,7 @@ def simulate_mjx(
       a contact or constraint buffer has NaN `qvel_hold` (a SIM_FAILURE in `classify`). Jit at
       the caller.
     """
-    from mujoco import mjx
+    from mujoco import mjx  # heavy: lazy
 
     ctrl = jnp.asarray(control_schedule(task))
     ends = jnp.asarray(_phase_ends(task), jnp.int32)
@@ -720,7 +720,7 @@ def simulate_designs_mjx(
 def _warp_lost_physics() -> int:
     """MuJoCo Warp's overflow bits that mean contacts or constraints were dropped (not the
     solver's iteration caps, which C MuJoCo also applies)."""
-    from mujoco.mjx.third_party.mujoco_warp import OverflowType as O  # noqa: N814
+    from mujoco.mjx.third_party.mujoco_warp import OverflowType as O  # noqa: N814  # heavy: lazy
 
     return int(O.NEFC | O.NJMAX_NNZ | O.BROADPHASE | O.NARROWPHASE | O.CCD | O.NVMAX)
 

@@ -245,7 +245,7 @@ def _volume(mesh: trimesh.Trimesh) -> float:
 
 
 def _to_manifold(mesh: trimesh.Trimesh):
-    import manifold3d
+    import manifold3d  # optional dependency
 
     return manifold3d.Manifold(
         mesh=manifold3d.Mesh(
@@ -596,7 +596,7 @@ def decompose_imprint(
         misses the mesh surface by more than `max_surface_deviation_m` (names
         max_piece_vertices).
     """
-    import coacd
+    import coacd  # optional dependency
 
     coacd.set_log_level("error")
     t0 = time.perf_counter()

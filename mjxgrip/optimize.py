@@ -174,7 +174,7 @@ def population_size(spec: OptimizeSpec, num_dims: int) -> int:
 
 @functools.lru_cache(maxsize=64)
 def _strategy(num_dims: int, population: int):
-    from evosax.algorithms import CMA_ES
+    from evosax.algorithms import CMA_ES  # heavy: lazy
 
     # evosax computes a few constants with jnp in __init__; build them eagerly even when the
     # first call happens while tracing, so no tracer is cached on the strategy object.

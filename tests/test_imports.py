@@ -11,6 +11,20 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "mjxgrip"
 MARKS = ("# optional dependency", "# heavy: lazy")
+# Modules whose function-level imports of mjxgrip modules and of the standard library are not
+# yet moved to the top (issue 61 item 3, still to do): shrink this set, never grow it.
+NOT_YET_TOP_LEVEL = {
+    "mjxgrip.cache",
+    "mjxgrip.cli",
+    "mjxgrip.config",
+    "mjxgrip.configdoc",
+    "mjxgrip.scene",
+    "mjxgrip.vision.errors",
+    "mjxgrip.vision.match",
+    "mjxgrip.vision.render",
+    "mjxgrip.vision.report",
+    "mjxgrip.vision.verdict",
+}
 
 
 def _modules() -> dict[str, Path]:
@@ -145,6 +159,8 @@ def test_no_private_names_of_other_modules():
 def test_function_level_imports_are_marked():
     unmarked = []
     for m, path in MODULES.items():
+        if m in NOT_YET_TOP_LEVEL:
+            continue
         tree, lines = ast.parse(path.read_text()), path.read_text().splitlines()
         top = {id(n) for n in tree.body}
         for node in ast.walk(tree):

@@ -35,7 +35,7 @@ def board_points(board_cols: int, board_rows: int, square_mm: float) -> np.ndarr
 
 
 def _load_gray(path) -> np.ndarray:
-    import cv2
+    import cv2  # optional dependency
 
     p = Path(path)
     if not p.is_file():
@@ -48,7 +48,7 @@ def _load_gray(path) -> np.ndarray:
 
 def find_board(img: np.ndarray, board_cols: int, board_rows: int) -> np.ndarray | None:
     """Sub-pixel inner corners (rows * cols, 2) of a uint8 image, in our order, or None."""
-    import cv2
+    import cv2  # optional dependency
 
     ok, corners = cv2.findChessboardCorners(
         img, (board_cols, board_rows), cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
@@ -90,7 +90,7 @@ def calibrate_from_images(
       ValueError: bad board settings, images of different sizes, or the board not found in the
         first image / in fewer than one image.
     """
-    import cv2
+    import cv2  # optional dependency
 
     if board_cols < 3 or board_rows < 3:
         raise ValueError(f"board_cols = {board_cols}, board_rows = {board_rows}: need >= 3 each")

@@ -346,7 +346,7 @@ def fit_runtime_model(num_templates, runtime_s, *, label: str = "") -> RuntimeMo
     non-negative intercept and slope (non-negative least squares), so predictions are never
     negative: on a loaded machine an unconstrained fit of a few noisy timings can come out with
     a negative slope or intercept."""
-    from scipy.optimize import nnls
+    from scipy.optimize import nnls  # heavy: lazy
 
     n = np.asarray(num_templates, np.float64)
     t = np.asarray(runtime_s, np.float64)
@@ -448,7 +448,7 @@ def error_model(
     }
     it = steps
     if progress:
-        from tqdm import tqdm
+        from tqdm import tqdm  # heavy: lazy
 
         it = tqdm(steps, desc="error model", unit="step")
     for step_deg in it:

@@ -420,7 +420,7 @@ def refine_poses(
     Returns:
       (B, 3) refined poses.
     """
-    import optax
+    import optax  # heavy: lazy
 
     from mjxgrip.vision.render import blur, part_coverage, part_geometry
 

@@ -62,7 +62,7 @@ def opencv_bank(bank: TemplateBank) -> OpenCVBank:
 @contextlib.contextmanager
 def opencv_threads(num: int):
     """Set OpenCV's own thread count for the block (1 while we run our own thread pool)."""
-    import cv2
+    import cv2  # optional dependency
 
     old = cv2.getNumThreads()
     cv2.setNumThreads(num)
@@ -152,7 +152,7 @@ def _select(cb: OpenCVBank, scores: np.ndarray, pos: np.ndarray):
 
 
 def _match_one_exhaustive(cb: OpenCVBank, img: np.ndarray):
-    import cv2
+    import cv2  # optional dependency
 
     lay = cb.layout
     u0, v0 = lay.crop_origin
@@ -181,7 +181,7 @@ def _candidates(profile: np.ndarray, k: int, w: int, periodic: bool) -> np.ndarr
 
 
 def _match_one_pyramid(cb: OpenCVBank, img: np.ndarray, k: int, w: int):
-    import cv2
+    import cv2  # optional dependency
 
     lay = cb.layout
     u0, v0 = lay.crop_origin

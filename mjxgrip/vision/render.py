@@ -340,7 +340,7 @@ def fractal_texture(key: jax.Array, spec: VisionSpec, shape: tuple[int, int]) ->
 
 @functools.lru_cache(maxsize=4)
 def _load_background(path: str, width: int, height: int) -> np.ndarray:
-    import cv2
+    import cv2  # optional dependency
 
     p = Path(path)
     if not p.is_file():

@@ -148,7 +148,7 @@ def measure_runtime(
     x_dev = jnp.asarray(images)
     it = list(steps_deg)
     if progress:
-        from tqdm import tqdm
+        from tqdm import tqdm  # heavy: lazy
 
         it = tqdm(it, desc="runtime", unit="step")
     for step_deg in it:
@@ -186,7 +186,7 @@ def measure_runtime(
 
 def _outline_polygons(task: TaskSpec, pose) -> list[np.ndarray]:
     """Image outlines (list of (M, 2) float arrays) of the part's hulls at a pose."""
-    import cv2
+    import cv2  # optional dependency
 
     from mjxgrip.vision.camera import matrices_from_spec
     from mjxgrip.vision.render import part_geometry_np
@@ -211,7 +211,7 @@ def draw_detections(
 
     Colours: truth green, detection red, ambiguous orange, anything else blue.
     """
-    import cv2
+    import cv2  # optional dependency
 
     img = (np.clip(image, 0, 1) * 255).astype(np.uint8)
     img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
@@ -360,7 +360,7 @@ def vision_report(task: TaskSpec, out_dir: Path, *, progress: bool = True) -> di
         )
         for i in range(nshow)
     ]
-    import cv2
+    import cv2  # optional dependency
 
     cv2.imwrite(str(out_dir / "detections.png"), np.concatenate(tiles, axis=1))
 
@@ -392,7 +392,7 @@ def read_image(image_path: str, task: TaskSpec) -> np.ndarray:
       PermissionError: the file cannot be read. ValueError: not a decodable image, or a size other
       than the camera's (vision.image_width_px x image_height_px).
     """
-    import cv2
+    import cv2  # optional dependency
 
     p = Path(image_path)
     name = repr(str(image_path))
@@ -447,7 +447,7 @@ def locate_report(image_path: str, task: TaskSpec, out_dir: Path) -> dict:
     Raises:
       see `read_image`.
     """
-    import cv2
+    import cv2  # optional dependency
 
     from mjxgrip.vision.match import THRESHOLDS
     from mjxgrip.vision.verdict import VERDICTS
