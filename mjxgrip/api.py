@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxgrip import geometry, grasp, optimize, vision
+from mjxgrip import geometry, grasp, optimize, schedule, vision
 from mjxgrip import scene as scene_lib
 from mjxgrip.cache import load_vision_state, save_vision_state
 from mjxgrip.config import ConfigError, OptimizeSpec, PartSpec, TaskSpec
@@ -313,7 +313,7 @@ def prepare(
     vtask = vision_key(task)
     pending = None
     if vision_state is None and submit is not None:
-        pending = submit(vision_state_for, vtask, submit=submit)
+        pending = submit(functools.partial(vision_state_for, submit=submit), vtask)
     sc = scene_lib.build_scene(task, part)
     mx = None
     if engine == "mjx":
@@ -343,11 +343,11 @@ def prepare(
 
 def task_context(task: TaskSpec) -> TaskContext:
     """`prepare(task)`, memoized per task in this process: the compatibility path of
-    `evaluate_batch(key, design, task=task)`. Safe to call inside a jit trace: the host-side
-    preparation then runs eagerly, not staged into the caller's graph. New code calls
-    `prepare` once and passes the context."""
-    with jax.ensure_compile_time_eval():
-        return _memo_context(task)
+    `evaluate_batch(key, design, task=task)`. Safe to call inside a jit trace: the preparation
+    runs on a thread of its own (`schedule.in_thread`), outside the caller's trace, so its
+    host-side JAX work is not staged into the caller's graph. New code calls `prepare` once,
+    outside any trace, and passes the context."""
+    return schedule.in_thread(_memo_context, task, name="mjxgrip-context").result()
 
 
 @functools.lru_cache(maxsize=8)

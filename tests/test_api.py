@@ -86,8 +86,8 @@ def test_explicit_context_gives_the_compatibility_path_bits(task, ctx):
     """`evaluate_batch(key, design, ctx)` (the context from `prepare`) and the compatibility
     form `evaluate_batch(key, design, task=task)` give the same bits for the same key."""
     d = _designs(task, [0.0, 3.0], [2.0, 6.0])
-    key = jax.random.key(3)
-    explicit = jax.jit(lambda k, x: api.evaluate_batch(k, x, api.prepare(task)))(key, d)
+    key, own = jax.random.key(3), api.prepare(task)  # host work, outside any trace
+    explicit = jax.jit(lambda k, x: api.evaluate_batch(k, x, own))(key, d)
     compat = jax.jit(lambda k, x: api.evaluate_batch(k, x, task=task))(key, d)
     for a, b in zip(jax.tree.leaves(explicit), jax.tree.leaves(compat), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
