@@ -1,4 +1,4 @@
-"""The default task's joint optimization, end to end: `workflow.run` (what `mjxgrip run default`
+"""The default task's joint optimization, end to end: `pipeline.run` (what `mjxgrip run default`
 does) timed from the task's preparation to the written report, with each generation's seconds
 (32 designs x 1024 grasps + vision at "full") printed as it finishes.
 
@@ -24,7 +24,7 @@ from pathlib import Path
 import jax
 
 from benchmarks.common import record
-from mjxgrip import api, config, workflow
+from mjxgrip import api, config, pipeline, workflow
 
 SIZES = {
     "tiny": {"preset": "smoke", "generations": 1},
@@ -221,7 +221,7 @@ def bench_workflow(size: str) -> list[dict]:
     stacks = _sample_stacks(os.environ.get("MJXGRIP_BENCH_STACKS"), t0)
     with tempfile.TemporaryDirectory() as tmp, _watch_compiles(t0) as compiles, stamped, stacks:
         folder = Path(keep or tmp)
-        rep = workflow.run(
+        rep = pipeline.run(
             task,
             folder,
             progress=False,

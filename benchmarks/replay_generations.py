@@ -101,9 +101,8 @@ def main(argv=None) -> int:
     own = cache.load_run_state(args.runs[0] / cache.RUN_FILE, vtask)
     if own is None:
         raise ValueError(f"{args.runs[0] / cache.RUN_FILE} is missing or of another task")
-    api.pin_vision_state(vtask, own)
     gens = [int(g) for g in args.gens.split(",")]
-    _, evaluate = optimize.compiled(workflow.JointObjective(task), spec)
+    _, evaluate = optimize.compiled(workflow.JointObjective(api.prepare(task, own)), spec)
     with args.out.open("w") as out:
         for p in args.runs:
             row = {"run": p.name, "chosen": chosen_rank(p, hists[p.name], x0, task)}
