@@ -90,7 +90,7 @@ def _run(
         np.ascontiguousarray(np.broadcast_to(ctrl[:, None], (ctrl.shape[0], n, ctrl.shape[1]))),
         dtype=float,
     )
-    ends = grasp._phase_ends(task)
+    ends = grasp.phase_ends(task)
     snaps = []
     peaks: dict = {}
     trace = None

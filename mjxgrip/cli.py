@@ -7,6 +7,10 @@
                     + verdict found (exit 0) / not_found (exit 3) / ambiguous (exit 4)
   mjxgrip calibrate IMAGES... --board COLSxROWS --square-mm S [--out FILE]
   mjxgrip config    [CONFIG] [--set k=v ...]                        the resolved task as TOML
+  mjxgrip check     sim-failures|convergence|replay|iterations RUN_DIR... [--out FILE]
+                    diagnostics of a finished run's folder, one JSON line per record
+  mjxgrip show      RUN_DIR [--pert DX,DY,DTHETA] [--out DIR]       picture + clip of one grasp
+                    of an align folder (metrics.json) or a run folder (final_design.toml)
 
 CONFIG is a TOML file of overrides (or a built-in preset name: default, smoke, quick, cluster);
 `--set section.key=value` overrides on top. Unknown keys are rejected. `mjxgrip config` lists
@@ -126,8 +130,11 @@ def cmd_locate(args) -> int:
     from mjxgrip.vision import locate_report  # heavy: lazy (`--help` stays fast)
 
     task = _task(args)
-    if not Path(args.image).is_file():
-        raise InputError(f"image {args.image!r} not found")
+    image = Path(args.image)
+    if image.is_dir():
+        raise InputError(f"image {args.image!r} is a directory, not an image file")
+    if not image.is_file():
+        raise InputError(f"image not found: {args.image}")
     check_writable_dir(args.out, "--out")
     res = locate_report(args.image, task, Path(args.out))
     print(json.dumps(res, indent=2, default=str))
@@ -173,11 +180,103 @@ def cmd_run(args) -> int:
     return 0
 
 
+def parse_perturbation(text: str) -> tuple[float, float, float]:
+    """`--pert DX,DY,DTHETA` (mm, mm, deg) -> (dx_m, dy_m, dtheta_rad)."""
+    import math
+
+    parts = [t.strip() for t in text.split(",")]
+    try:
+        dx, dy, dt = (float(t) for t in parts)
+    except ValueError:
+        raise InputError(
+            f"--pert {text!r} must be three numbers DX,DY,DTHETA (mm, mm, deg), e.g. 1.5,0,-4"
+        ) from None
+    if not all(math.isfinite(v) for v in (dx, dy, dt)):
+        raise InputError(f"--pert {text!r}: the numbers must be finite")
+    return dx * 1e-3, dy * 1e-3, math.radians(dt)
+
+
+def cmd_show(args) -> int:
+    from mjxgrip.align import show_report  # heavy: lazy (jax, mujoco; `--help` stays fast)
+
+    pert = parse_perturbation(args.pert)
+    if not Path(args.run_dir).is_dir():
+        raise InputError(f"RUN_DIR {args.run_dir!r} is not a folder")
+    if args.out is not None:
+        check_writable_dir(args.out, "--out")
+    res = show_report(args.run_dir, pert, args.out)
+    print(json.dumps(res, indent=2))
+    return 0
+
+
 def cmd_config(args) -> int:
     from mjxgrip.configdoc import task_to_toml  # heavy: lazy (`--help` stays fast)
 
     sys.stdout.write(task_to_toml(_task(args)))
     return 0
+
+
+def _emit(records, out: str | None) -> None:
+    """Print each record as a JSON line, and append it to `out` (JSONL) when given."""
+    f = open(out, "a") if out else None  # noqa: SIM115 - closed below, written as records come
+    try:
+        for rec in records:
+            line = json.dumps(rec, default=str)
+            print(line, flush=True)
+            if f is not None:
+                f.write(line + "\n")
+                f.flush()
+    finally:
+        if f is not None:
+            f.close()
+
+
+def cmd_check(args) -> int:
+    from mjxgrip import diagnostics
+
+    if args.out:
+        check_writable_file(args.out, "--out")
+    if args.check == "sim-failures":
+        records = diagnostics.sim_failures(args.run)
+    elif args.check == "convergence":
+        records = diagnostics.convergence(args.run)
+    elif args.check == "replay":
+        try:
+            gens = [int(g) for g in args.gens.split(",") if g.strip()]
+        except ValueError:
+            raise InputError(f"--gens {args.gens!r} must be a comma list of integers") from None
+        records = diagnostics.replay(args.runs, gens, rounds=args.rounds, preset=args.preset)
+    else:
+        records = [diagnostics.failure_iterations(args.run, args.generation)]
+    _emit(records, args.out)
+    return 0
+
+
+_CHECKS = {
+    "sim-failures": "where the run's simulation failures come from (C MuJoCo, finer time steps)",
+    "convergence": "are the initial and final answers converged in the time step? (C MuJoCo)",
+    "replay": "evaluate chosen generations of finished runs again: time and same fitness",
+    "iterations": "which rollouts set MuJoCo Warp's solver iterations (needs Warp)",
+}
+
+
+def _add_check(sub) -> None:
+    ch = sub.add_parser("check", help="diagnostics of a finished `mjxgrip run` folder")
+    kinds = ch.add_subparsers(dest="check", required=True, metavar="CHECK")
+    for name, text in _CHECKS.items():
+        k = kinds.add_parser(name, help=text, description=text)
+        if name == "replay":
+            k.add_argument("runs", nargs="+", metavar="RUN_DIR", help="finished runs of one task")
+            k.add_argument("--gens", default="2,5,10,15,20,25,29", help="0-based generations")
+            k.add_argument("--rounds", type=int, default=2)
+            k.add_argument("--preset", default=None, help="the runs' preset (default: default)")
+        else:
+            k.add_argument("run", metavar="RUN_DIR", help="a `mjxgrip run` output folder")
+        if name == "iterations":
+            k.add_argument("--generation", type=int, default=None, help="default: the worst")
+        k.add_argument("--out", default=None, help="also append the records to this JSONL file")
+        _add_verbose(k, argparse.SUPPRESS)
+        k.set_defaults(fn=cmd_check)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -213,11 +312,26 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", default="camera.toml", help="TOML file for the [vision] keys")
     _add_verbose(c, argparse.SUPPRESS)
     c.set_defaults(fn=cmd_calibrate)
+    sh = sub.add_parser(
+        "show",
+        help="render one grasp (pictures and a GIF) of an align or run folder's finger",
+    )
+    sh.add_argument("run_dir", help="an `mjxgrip align` or `mjxgrip run` output folder")
+    sh.add_argument(
+        "--pert",
+        default="0,0,0",
+        metavar="DX,DY,DTHETA",
+        help="the part's displacement: mm, mm, deg (default 0,0,0: the nominal grasp)",
+    )
+    sh.add_argument("--out", default=None, help="output folder (default RUN_DIR/show)")
+    _add_verbose(sh, argparse.SUPPRESS)
+    sh.set_defaults(fn=cmd_show)
     cfg = sub.add_parser(
         "config", help="print the resolved task as TOML: every key with unit, range and meaning"
     )
     _add_config(cfg)
     cfg.set_defaults(fn=cmd_config)
+    _add_check(sub)
     return p
 
 
@@ -312,6 +426,8 @@ def main(argv=None, *, exit_after_interrupt_s: float | None = None) -> int:
         not stopped within this many seconds (the console script: 2 s); None = wait for it.
     """
     args = build_parser().parse_args(argv)
+    # headless rendering (mjxgrip.render): EGL needs no display; set before MuJoCo is imported
+    os.environ.setdefault("MUJOCO_GL", "egl")
     watch = _SigintWatch(exit_after_interrupt_s, lambda: interrupted_message(args.command, args))
     try:
         with watch:

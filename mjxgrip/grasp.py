@@ -276,7 +276,7 @@ _part_reach_host = host_jit(part_reach, static_argnums=0)
 # Engines
 
 
-def _phase_ends(task: TaskSpec) -> tuple[int, int, int]:
+def phase_ends(task: TaskSpec) -> tuple[int, int, int]:
     na, nc, nl, nh = phase_steps(task)
     return na + nc - 1, na + nc + nl - 1, na + nc + nl + nh - 1
 
@@ -429,7 +429,7 @@ def simulate_c(
             d.act[:] = act
             mujoco.mj_getState(m0, d, init[k * num_perts + i], spec)
     ctrl = control_schedule(task).astype(np.float64)[None]
-    ends = _phase_ends(task)
+    ends = phase_ends(task)
     total = num_designs * num_perts
     out = np.empty((total, 3, m0.nq))
     qvel = np.empty((total, m0.nv))
@@ -566,7 +566,7 @@ def simulate_mjx(
     from mujoco import mjx  # heavy: lazy
 
     ctrl = jnp.asarray(control_schedule(task))
-    ends = jnp.asarray(_phase_ends(task), jnp.int32)
+    ends = jnp.asarray(phase_ends(task), jnp.int32)
     perts = jnp.asarray(perturbations, jnp.float32)
 
     left, right = scene.finger_qpos_adr
@@ -829,7 +829,7 @@ def sim_failure_kinds(
         finite &= jnp.all(jnp.isfinite(q), -1)
     part_h = _finite_part_position(scene, qpos[2])
     dt = task.sim.timestep_s
-    expected_t = _phase_ends(task)[-1] * dt + dt
+    expected_t = phase_ends(task)[-1] * dt + dt
     return {
         "non_finite": ~finite,
         "c_reset": jnp.abs(jnp.asarray(snaps.time_hold, jnp.float32) - expected_t) > 0.5 * dt,

@@ -113,7 +113,7 @@ _STOP = _UB + 2.0 * _AU + (_UB - _LB) / 2.0  # 1.6 = _START + _PERIOD
 _STD_MIN = 1e-10
 
 _CHECKPOINT_FORMAT = 1
-# the checkpoint's name in a run folder (`run_workflow`)
+# the checkpoint's name in a run folder (`pipeline.optimize_task`)
 CHECKPOINT_FILE = "checkpoint.npz"
 
 

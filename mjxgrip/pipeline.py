@@ -13,8 +13,10 @@
    draws (`workflow.reselect`).
 4. `finalize`: the final design's metrics on generation 0's draw; the answer pools the draws.
 5. `write`: report.json (everything, including the resolved config), summary.txt,
-   finger_optimized.stl, fig1_overlay.png, fig3_quantization.png (beside convergence.png,
-   pareto.png, optimization.json and checkpoint.npz from `search`).
+   final_design.toml (the chosen design, loadable by align and run), finger.png and
+   finger_optimized_mm.stl (`mjxgrip.export`, with the chosen design's grasp pictures),
+   fig1_overlay.png, fig3_quantization.png (beside convergence.png, pareto.png,
+   optimization.json and checkpoint.npz from `search`).
 
 The overlap of host and device work (threads, compile-ahead, GC deferral) is `schedule`'s; the
 stages call the libraries (api, optimize, workflow, figures), which run on the caller's thread.
@@ -38,9 +40,9 @@ from tqdm.auto import tqdm
 from mjxgrip import (
     api,
     cache,
+    export,
     figures,
     files,
-    geometry,
     grasp,
     optimize,
     parallel,
@@ -580,18 +582,23 @@ def write(
     *,
     primary: bool,
 ) -> dict[str, Any]:
-    """The STL, Fig. 1, report.json and summary.txt (process 0 writes the files); the report."""
+    """The design files (`export.write_design_files`: final_design.toml, finger.png, the STL in
+    mm and the chosen design's grasp pictures), Fig. 1, report.json and summary.txt (process 0
+    writes the files); the report."""
     task, out, target = p.task, p.out, p.task.align.target_rate
-    fig1 = fig3 = None
+    fig1 = fig3 = design_files = None
     if fig_inputs is not None:
         (vis, outcomes), fig3 = fig_inputs
-        best = d["best"]
+        # final_design.toml, finger.png, the STL (mm), the chosen design's grasp pictures
         with schedule.timed(stage_s, "stl"):
-            geometry.export_finger_stl(
-                best.finger._replace(**{k: v[0] for k, v in best.finger._asdict().items()}),
-                task.finger.cut,
-                out / "finger_optimized.stl",
-                units="mm",
+            design_files = export.write_design_files(
+                out,
+                task,
+                p.init.finger,
+                d["best"].finger,
+                d["final_design"]["theta_step_deg"],
+                scene=p.ctx.scene,
+                grasps=(vis, outcomes),
             )
         with schedule.timed(stage_s, "plots"):
             _, ys, ts = grasp.grid_axes(task.perturb)
@@ -625,6 +632,7 @@ def write(
         },
         "fig1": fig1,
         "fig3_quantization": fig3,
+        "design_files": design_files,
         "optimization": {
             "json": res.paths.get("json"),
             "generations": len(res.history),
@@ -670,17 +678,7 @@ def _fig3_when_ready(
 ) -> list[dict]:
     """Fig. 3 (`out/fig3_quantization.png`) once its rows (`pending`) are computed; the rows."""
     rows = pending.result()
-    range_rad = ctx.table.range_rad
-    markers = [
-        (
-            float(wf.num_templates_host(np.float32(np.radians(deg)), range_rad)),
-            f"{lb}: {deg:.2f} deg",
-        )
-        for lb, deg in steps
-    ]
-    figures.run_fig3(
-        out / "fig3_quantization.png", rows, ctx.runtime_model.label or "model", markers
-    )
+    figures.run_fig3(out / "fig3_quantization.png", rows, ctx.runtime_model.label or "model", steps)
     return rows
 
 

@@ -9,9 +9,10 @@ the search space, the joint objective, the re-selection and the report's data.
    final design is picked from the run's best candidates on fresh vision-error draws
    (`reselect`), and "can compensate?" is answered for it on those draws and generation 0's.
 4. Write a report folder: report.json (everything, including the resolved config),
-   optimization.json + checkpoint.npz (resumable), finger_optimized.stl, fig1_overlay.png (vision
-   error cloud on the alignment map), fig3_quantization.png, convergence.png, pareto.png and
-   summary.txt.
+   optimization.json + checkpoint.npz (resumable), final_design.toml (the chosen design, loadable
+   by align and run), finger.png and finger_optimized_mm.stl (`mjxgrip.export`),
+   fig1_overlay.png (vision error cloud on the alignment map), fig3_quantization.png,
+   convergence.png, pareto.png and summary.txt.
 
 The search space is the unit cube over `optimize.finger_params` (mapped linearly onto
 `optimize.finger_ranges`, by default `geometry.PARAM_BOUNDS`) plus the rotation step (onto
@@ -425,11 +426,3 @@ def fig3_rows(task: TaskSpec, table: Any, runtime_model: Any) -> list[dict]:
         for s, n, a, p, g, r in zip(steps, num, stats[0], stats[1], stats[4], runtime, strict=True)
     ]
     return rows
-
-
-def _num_templates(step_rad: jax.Array, range_rad: float) -> jax.Array:
-    """`vision.num_templates_for_step`, for `num_templates_host` (Fig. 3 in a figure thread)."""
-    return vision.num_templates_for_step(step_rad, range_rad)
-
-
-num_templates_host = host_jit(_num_templates, static_argnums=1)

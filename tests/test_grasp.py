@@ -93,9 +93,10 @@ def test_centred_grasp_aligned_with_both_fingers_in_contact(sc, task):
     # Lifted to the commanded height, at rest in the hand, with little interpenetration.
     a = sc.part_qpos_adr
     assert d.qpos[a + 2] > 0.9 * task.sim.lift_mm * 1e-3
-    hand_vel = d.qvel[sc.lift_qpos_adr]
-    assert np.abs(d.qvel[a : a + 3] - [0, 0, hand_vel]).max() < 1e-3  # < 1 mm/s: no jitter
-    assert np.abs(d.qvel[a + 3 : a + 6]).max() < 0.02  # rad/s
+    v = sc.part_dof_adr  # velocities are indexed by dof, not by qpos address
+    hand_vel = d.qvel[sc.lift_dof_adr]
+    assert np.abs(d.qvel[v : v + 3] - [0, 0, hand_vel]).max() < 1e-3  # < 1 mm/s: no jitter
+    assert np.abs(d.qvel[v + 3 : v + 6]).max() < 0.02  # rad/s
     pen = max(-c.dist for c in d.contact[: d.ncon] if {int(c.geom1), int(c.geom2)} & part)
     assert pen < 0.5e-3
     out, _ = _run(sc, task, _params(task), np.zeros((0, 3)))
@@ -344,7 +345,7 @@ def test_c_blow_ups_are_sim_failures_and_not_printed(sc, task, capfd, monkeypatc
     before = mujoco.get_mju_user_warning()
     out, snaps = _run(blowing, task, _params(task), np.zeros((2, 3)))
     assert (np.asarray(out.status) == grasp.Status.SIM_FAILURE).all()
-    full_time = (grasp._phase_ends(task)[-1] + 1) * task.sim.timestep_s
+    full_time = (grasp.phase_ends(task)[-1] + 1) * task.sim.timestep_s
     assert np.all(np.asarray(snaps.time_hold) < 0.5 * full_time)  # reset by C MuJoCo
     printed = capfd.readouterr()
     assert "unstable" not in printed.out + printed.err

@@ -230,43 +230,30 @@ def draw_detections(
 
 
 def _fig3(path: Path, rows: list[dict], runtime: dict) -> None:
-    """Fig. 3 of `mjxgrip vision` (`figures.fig3`): the matchers' runtimes and the angle-error
-    stds against the rotation step, gross failure rates beside them."""
-    steps = [r["step_deg"] for r in rows]
-    runtimes = []
+    """`mjxgrip vision`'s Fig. 3 (`figures.fig3_figure`, the one implementation `run` uses too)."""
+
+    series = []
     if "jax_s" in runtime:
-        values = [1e3 * t for t in runtime["jax_s"]]
-        runtimes.append((values, "o-", "tab:blue", f"runtime JAX ({runtime['device']})"))
+        series.append((f"runtime JAX ({runtime['device']})", [1e3 * t for t in runtime["jax_s"]]))
     if "opencv_s" in runtime:
-        values = [1e3 * t for t in runtime["opencv_s"]]
-        label = f"runtime OpenCV ({runtime['cpu_count']} threads)"
-        runtimes.append((values, "s--", "tab:cyan", label))
-    figures.fig3(
-        path,
-        steps,
-        runtimes=runtimes,
-        angle_stds=[
-            ([r["std_theta_deg"] for r in rows], "^-", "tab:red", "angle-error std (refined)"),
+        series.append(
             (
-                [r["std_theta_template_deg"] for r in rows],
-                "v:",
-                "tab:orange",
-                "angle-error std (template angle)",
-            ),
-            ([s / math.sqrt(12) for s in steps], "-", "0.6", "step / sqrt(12)"),
+                f"runtime OpenCV ({runtime['cpu_count']} threads)",
+                [1e3 * t for t in runtime["opencv_s"]],
+            )
+        )
+    fig = figures.fig3_figure(
+        [r["step_deg"] for r in rows],
+        series,
+        [
+            ("angle-error std (refined)", [r["std_theta_deg"] for r in rows]),
+            ("angle-error std (template angle)", [r["std_theta_template_deg"] for r in rows]),
         ],
-        xlabel="rotation quantization [deg]",
-        runtime_label="runtime per image [ms]",
-        angle_label="std of angle error [deg]",
         title=f"{runtime['method']} matcher: runtime and angle error vs quantization",
-        runtime_scale="log",
-        # gross failures are excluded from the stds: show their rate beside them
-        notes=[
-            (f"{100 * r['gross_rate']:.1f}% gross", r["step_deg"], r["std_theta_deg"])
-            for r in rows
-            if r["gross_rate"] > 0
-        ],
+        gross_rate=[r["gross_rate"] for r in rows],
+        log_runtime=True,
     )
+    fig.savefig(path, dpi=120)
 
 
 def vision_report(task: TaskSpec, out_dir: Path, *, progress: bool = True) -> dict:
