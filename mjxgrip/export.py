@@ -212,7 +212,7 @@ def write_design_files(
     """`mjxgrip run`'s design files in `out_dir`: `final_design.toml` (`design_task`),
     `finger.png` (`finger_figure`) and `finger_optimized_mm.stl` (`write_stl`); with `scene`
     (the task's Scene) and `grasps` (Fig. 1's vision-error perturbations (N, 3) and the chosen
-    design's outcomes over the grid's plane at dx = 0 and them, `workflow._plane_outcomes`) also
+    design's outcomes over the grid's plane at dx = 0 and them, `workflow.plane_outcomes`) also
     the grasp pictures of the chosen design (`render.outcome_pictures`). Returns the names."""
     out = Path(out_dir)
     final_task = design_task(task, chosen, theta_step_deg)

@@ -447,7 +447,7 @@ def design_pictures(
 
 
 def plane_perturbations(task: TaskSpec, extra: np.ndarray) -> tuple[np.ndarray, int]:
-    """The grasps of `mjxgrip run`'s Fig. 1 (`workflow._plane_outcomes`), in its order: the grid's
+    """The grasps of `mjxgrip run`'s Fig. 1 (`workflow.plane_outcomes`), in its order: the grid's
     plane at the centre's dx, then `extra` (N, 3); and the index of the nominal grasp."""
     grid, (nx, ny, nt) = grasp.grid_perturbations(task.perturb)
     plane = grid.reshape(nx, ny * nt, 3)[nx // 2]
