@@ -4,7 +4,7 @@ Two ways of running generations are timed, because the workflow uses the first a
 studies the second:
 
 - `optimize_step_loop`: a Python loop of the jitted `generation_step` (one dispatch and one host
-  transfer of the record per generation, as `run_workflow` does with its checkpoints);
+  transfer of the record per generation, as `pipeline.optimize_task` does with its checkpoints);
 - `optimize_scan`: `run_generations`, all generations in one `lax.scan`.
 
 The toy objective is a noisy ill-conditioned quadratic in [0, 1]^n with one noise draw per

@@ -1,4 +1,4 @@
-"""The default task's joint optimization, end to end: `workflow.run` (what `mjxgrip run default`
+"""The default task's joint optimization, end to end: `pipeline.run` (what `mjxgrip run default`
 does) timed from the task's preparation to the written report, with each generation's seconds
 (32 designs x 1024 grasps + vision at "full") printed as it finishes.
 
@@ -24,7 +24,7 @@ import jax
 
 from benchmarks.common import record
 from benchmarks.suite import Options
-from mjxgrip import api, config, workflow
+from mjxgrip import api, config, pipeline, workflow
 
 SIZES = {
     "tiny": {"preset": "smoke", "generations": 1},
@@ -48,7 +48,7 @@ def bench_context(opts: Options) -> list[dict]:
     imgs, _ = vision.render_scene_set(jax.random.key(0), task, task.align.num_vision_scenes)
     jax.block_until_ready(imgs)
     t2 = time.perf_counter()
-    table, model, _ = api._vision_state(api._vision_key(task))
+    table, model, _ = api.vision_state_for(api.vision_key(task))
     t3 = time.perf_counter()
     return [
         record(
@@ -218,7 +218,7 @@ def bench_workflow(opts: Options) -> list[dict]:
     stacks = _sample_stacks(opts.stacks, t0)
     with tempfile.TemporaryDirectory() as tmp, _watch_compiles(t0) as compiles, stamped, stacks:
         folder = Path(keep or tmp)
-        rep = workflow.run(
+        rep = pipeline.run(
             task,
             folder,
             progress=False,

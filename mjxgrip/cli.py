@@ -82,7 +82,7 @@ def _print_summary(title: str, data: dict, keys) -> None:
 
 
 def cmd_align(args) -> int:
-    from mjxgrip.api import align_report
+    from mjxgrip.align import align_report  # heavy: lazy (jax, mujoco; `--help` stays fast)
 
     task = _task(args)
     check_writable_dir(args.out, "--out")
@@ -104,7 +104,7 @@ def cmd_align(args) -> int:
 
 
 def cmd_vision(args) -> int:
-    from mjxgrip.vision import vision_report
+    from mjxgrip.vision import vision_report  # heavy: lazy (`--help` stays fast)
 
     task = _task(args)
     check_writable_dir(args.out, "--out")
@@ -127,7 +127,7 @@ The JSON (stdout and OUT/<stem>_locate.json) holds the verdict, pose, scores and
 
 
 def cmd_locate(args) -> int:
-    from mjxgrip.vision import locate_report
+    from mjxgrip.vision import locate_report  # heavy: lazy (`--help` stays fast)
 
     task = _task(args)
     image = Path(args.image)
@@ -142,7 +142,7 @@ def cmd_locate(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from mjxgrip.vision import calibrate_cli
+    from mjxgrip.vision import calibrate_cli  # heavy: lazy (`--help` stays fast)
 
     try:
         cols, rows = (int(v) for v in args.board.lower().split("x"))
@@ -159,9 +159,9 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from mjxgrip.cache import enable_compilation_cache
-    from mjxgrip.parallel import initialize_distributed
-    from mjxgrip.workflow import run
+    from mjxgrip.cache import enable_compilation_cache  # heavy: lazy (`--help` stays fast)
+    from mjxgrip.parallel import initialize_distributed  # heavy: lazy (`--help` stays fast)
+    from mjxgrip.pipeline import run  # heavy: lazy (jax, mujoco; `--help` stays fast)
 
     task = _task(args)
     # a resumed run's folder must exist (and hold its checkpoint: `run` checks before it writes)
@@ -197,7 +197,7 @@ def parse_perturbation(text: str) -> tuple[float, float, float]:
 
 
 def cmd_show(args) -> int:
-    from mjxgrip.api import show_report
+    from mjxgrip.align import show_report  # heavy: lazy (jax, mujoco; `--help` stays fast)
 
     pert = parse_perturbation(args.pert)
     if not Path(args.run_dir).is_dir():
@@ -210,7 +210,7 @@ def cmd_show(args) -> int:
 
 
 def cmd_config(args) -> int:
-    from mjxgrip.configdoc import task_to_toml
+    from mjxgrip.configdoc import task_to_toml  # heavy: lazy (`--help` stays fast)
 
     sys.stdout.write(task_to_toml(_task(args)))
     return 0

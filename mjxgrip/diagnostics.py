@@ -35,7 +35,7 @@ from mujoco import mjx
 
 from mjxgrip import __version__, api, cache, config, geometry, grasp, optimize, scene, vision
 from mjxgrip.config import InputError, TaskSpec, apply_overrides
-from mjxgrip.workflow import JointObjective, best_distinct, design_to_unit, unit_to_design
+from mjxgrip.workflow import JointObjective, best_distinct, design_to_unit, space, unit_to_design
 
 REPORT_FILE = "report.json"
 CHECKPOINT_FILE = optimize.CHECKPOINT_FILE
@@ -201,11 +201,9 @@ def convergence(run_dir: str | Path, steps: dict[str, dict] | None = None) -> li
     report, task = read_report(run_dir)
     steps = steps or CONVERGENCE_STEPS
     task = dataclasses.replace(task, engine=dataclasses.replace(task.engine, engine="c"))
-    vtask = api._vision_key(task)
-    own = cache.load_run_state(run_dir / cache.RUN_FILE, vtask)
-    if own is not None:
-        api.pin_vision_state(vtask, own)
-    ctx = api.task_context(task)
+    # the run's own vision state where it has one (None: the task's, `api.prepare`)
+    own = cache.load_run_state(run_dir / cache.RUN_FILE, api.vision_key(task))
+    ctx = api.prepare(task, own)
     key = optimize.generation_keys(jax.random.key(task.optimize.seed), 0)[1]
     num = task.align.num_compensation_grasps
     g = ctx.grid.shape[0]
@@ -214,9 +212,7 @@ def convergence(run_dir: str | Path, steps: dict[str, dict] | None = None) -> li
         design = report[which]["design"]
         finger = _finger(task, design)
         step = jnp.float32(math.radians(design["theta_step_deg"]))
-        vis = api._vision_perturbations(
-            key, ctx.table, vision.errors_for_step(ctx.table, step), num
-        )
+        vis = api.vision_perturbations(key, ctx.table, vision.errors_for_step(ctx.table, step), num)
         perts = np.concatenate([ctx.grid, np.asarray(vis)]).astype(np.float32)[None]
         flags, results = {}, {}
         for name, fields in steps.items():
@@ -309,7 +305,7 @@ def replay(
     task = config.load_task(preset, [])
     spec = task.optimize
     x0 = design_to_unit(api.initial_design(task), task)
-    names = [*task.optimize.finger_params, "theta_step"]  # the search space, as run_workflow's
+    names = [n for n, _, _ in space(task)]  # the search space, as pipeline.prepare's
     meta = optimize.run_meta(task, x0, names)  # as a resumed run is checked
     hists = {}
     for p in run_dirs:
@@ -320,12 +316,11 @@ def replay(
         timing = json.loads((p / "optimization.json").read_text())["timing"]
         hists[p] = (hist[".unit_params"], hist[".fitness"], timing["generation_s_this_session"])
     # the first run's vision state: its runtime model is a measurement, part of the fitness
-    vtask = api._vision_key(task)
+    vtask = api.vision_key(task)
     own = cache.load_run_state(run_dirs[0] / cache.RUN_FILE, vtask)
     if own is None:
         raise InputError(f"{run_dirs[0] / cache.RUN_FILE} is missing or of another task")
-    api.pin_vision_state(vtask, own)
-    _, evaluate = optimize.compiled(JointObjective(task), spec)
+    _, evaluate = optimize.compiled(JointObjective(api.prepare(task, own)), spec)
     for p, (units, fitness, _) in hists.items():
         yield {
             "name": "replay_chosen",
@@ -346,9 +341,9 @@ def replay(
                 fit, _ = evaluate(k_eval, jax.device_put(units[g]))
                 fit = np.asarray(jax.block_until_ready(fit))
                 sec = time.perf_counter() - t0
-                # run_workflow dispatches one generation ahead, and a dispatch returns shortly
-                # before the device is done: the interval that ends after generation g's
-                # dispatch, seconds[g - 1], is (mostly) generation g's device time
+                # pipeline.optimize_task dispatches one generation ahead, and a dispatch
+                # returns shortly before the device is done: the interval that ends after
+                # generation g's dispatch, seconds[g - 1], is (mostly) generation g's device time
                 own_s = float(seconds[g - 1]) if 2 <= g <= len(seconds) else None
                 yield {
                     "name": "replay_generation",
@@ -388,7 +383,7 @@ def failure_iterations(run_dir: str | Path, generation: int | None = None) -> di
     fm, flat, _ = grasp.flatten_worlds(bm, axes, jnp.asarray(perts, jnp.float32))
     data = grasp.make_template_data(sc.model, "warp", flat.shape[0])
     ctrl = jnp.asarray(grasp.control_schedule(task))
-    ends = jnp.asarray(grasp._phase_ends(task), jnp.int32)
+    ends = jnp.asarray(grasp.phase_ends(task), jnp.int32)
 
     def one(m, qpos0):
         # simulate_mjx's rollout, with the solver iterations of every step

@@ -19,9 +19,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import trimesh
+from matplotlib.figure import Figure
 
-from mjxgrip import geometry
+from mjxgrip import geometry, render
 from mjxgrip.config import InputError, TaskSpec, apply_overrides
+from mjxgrip.configdoc import task_to_toml
 
 __all__ = [
     "DESIGN_FILE",
@@ -70,8 +73,6 @@ def design_task(task: TaskSpec, finger: geometry.FingerParams, theta_step_deg: f
 def write_design_toml(path: str | Path, task: TaskSpec, *, note: str = "") -> Path:
     """Write `task` (every key, with its unit and range as comments) as a config file that
     `mjxgrip.config.load_task` loads back as the same task."""
-    from mjxgrip.configdoc import task_to_toml
-
     head = [
         "# mjxgrip run: the final design. [finger] and [vision] hold the chosen design; the other",
         "# sections are the task the run ran. Load it as it is:",
@@ -87,7 +88,7 @@ def cross_section_mm(params: geometry.FingerParams, cut: str) -> np.ndarray:
     """The finger's outline across its length (the y-z plane, finger frame, mm): the blank
     depth x width with the groove in the grasping face z = 0; (N, 2) [y, z], closed."""
     p = _scalar(params)
-    g = geometry._groove(p, cut, np)
+    g = geometry.groove(p, cut, np)
     depth, width = float(p.depth) * 1e3, float(p.width) * 1e3
     b1, b2, d = float(g.b1) * 1e3, float(g.b2) * 1e3, float(g.d) * 1e3
     m1, m2 = b1 + d * math.tan(float(g.beta1)), b2 + d * math.tan(float(g.beta2))
@@ -102,7 +103,7 @@ def side_profile_mm(params: geometry.FingerParams) -> np.ndarray:
     """The finger's outline along its length (the x-z plane, mm): base x = 0 to tip x = length,
     grasping face z = 0, back face z = -width with the tip chamfer; (N, 2) [x, z], closed."""
     p = _scalar(params)
-    c, x_c = geometry._chamfer_terms(p, np)
+    c, x_c = geometry.chamfer_terms(p, np)
     length, width = float(p.length) * 1e3, float(p.width) * 1e3
     c, x_c = float(c) * 1e3, float(x_c) * 1e3
     return np.asarray(
@@ -112,7 +113,7 @@ def side_profile_mm(params: geometry.FingerParams) -> np.ndarray:
 
 def _dimensions(params: geometry.FingerParams, cut: str) -> str:
     p = _scalar(params)
-    g = geometry._groove(p, cut, np)
+    g = geometry.groove(p, cut, np)
     d = float(g.d) * 1e3
     mouth = (
         float(g.b1)
@@ -140,8 +141,6 @@ def finger_figure(
     """A matplotlib Figure (object API) of the two designs: left the cross-section across the
     finger (y-z), right the side profile (x-z), mm, equal scales; the initial design dashed
     grey, the chosen one filled blue, each legend entry with its dimensions."""
-    from matplotlib.figure import Figure
-
     fig = Figure(figsize=(10.0, 4.6))
     ax_s, ax_p = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.0, 1.6]})
     styles = (
@@ -186,8 +185,6 @@ def write_stl(
 ) -> Path:
     """`geometry.finger_mesh` as a binary STL in `units` ("mm" or "m"), the unit also stated in
     the 80-byte STL header (e.g. "mjxgrip finger (v cut), units: mm")."""
-    import trimesh
-
     if units not in _STL_UNITS:
         raise InputError(f"write_stl: units = {units!r} is not allowed: choose 'm' or 'mm'")
     mesh = geometry.finger_mesh(_scalar(params), cut).copy()
@@ -215,7 +212,7 @@ def write_design_files(
     """`mjxgrip run`'s design files in `out_dir`: `final_design.toml` (`design_task`),
     `finger.png` (`finger_figure`) and `finger_optimized_mm.stl` (`write_stl`); with `scene`
     (the task's Scene) and `grasps` (Fig. 1's vision-error perturbations (N, 3) and the chosen
-    design's outcomes over the grid's plane at dx = 0 and them, `workflow._plane_outcomes`) also
+    design's outcomes over the grid's plane at dx = 0 and them, `workflow.plane_outcomes`) also
     the grasp pictures of the chosen design (`render.outcome_pictures`). Returns the names."""
     out = Path(out_dir)
     final_task = design_task(task, chosen, theta_step_deg)
@@ -229,8 +226,6 @@ def write_design_files(
         "stl_mm": STL_FILE,
     }
     if scene is not None and grasps is not None:
-        from mjxgrip import render
-
         perts, nominal = render.plane_perturbations(task, grasps[0])
         res["pictures"] = render.outcome_pictures(
             scene, final_task, _scalar(chosen), perts, grasps[1], nominal, out, label="chosen: "

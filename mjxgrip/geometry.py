@@ -140,7 +140,7 @@ PARAM_BOUNDS: dict[str, tuple[float, float]] = {
 }
 
 # field -> (FingerSpec key, SI -> spec unit factor, spec unit)
-_SPEC_KEYS: dict[str, tuple[str, float, str]] = {
+SPEC_KEYS: dict[str, tuple[str, float, str]] = {
     "length": ("length_mm", 1e3, "mm"),
     "width": ("width_mm", 1e3, "mm"),
     "depth": ("depth_mm", 1e3, "mm"),
@@ -163,7 +163,7 @@ _SPEC_KEYS: dict[str, tuple[str, float, str]] = {
 _BOUND_RTOL = 1e-6
 
 
-def _bound_slack(field: str) -> float:
+def bound_slack(field: str) -> float:
     lo, hi = PARAM_BOUNDS[field]
     return _BOUND_RTOL * max(abs(lo), abs(hi))
 
@@ -226,7 +226,7 @@ class FingerParams(NamedTuple):
         eager jnp operation is compiled on its own) and a trace takes them as constants."""
         values = {}
         for field in FINGER_FIELDS:
-            key, factor, _ = _SPEC_KEYS[field]
+            key, factor, _ = SPEC_KEYS[field]
             values[field] = np.asarray(getattr(spec, key) / factor, dtype=np.float32)
         return cls(**values)
 
@@ -242,7 +242,7 @@ class FingerParams(NamedTuple):
         """
         out: dict[str, Any] = {} if cut is None else {"cut": cut}
         for field in FINGER_FIELDS:
-            key, factor, _ = _SPEC_KEYS[field]
+            key, factor, _ = SPEC_KEYS[field]
             value = np.asarray(getattr(self, field), dtype=np.float64) * factor
             # float32 holds ~7 significant digits: report those, not the binary rounding noise.
             rounded = np.vectorize(lambda v: float(f"{v:.7g}"), otypes=[np.float64])(value)
@@ -273,7 +273,7 @@ def _check_cut(cut: str) -> None:
         raise ValueError(f"finger.cut = {cut!r} is not allowed: choose one of {list(CUT_FAMILIES)}")
 
 
-def _groove(params: FingerParams, cut: str, xp) -> Groove:
+def groove(params: FingerParams, cut: str, xp) -> Groove:
     _check_cut(cut)
     zero = xp.zeros_like(params.length)
     if cut == "flat":
@@ -303,10 +303,10 @@ def groove_trapezoid(params: FingerParams, cut: str) -> Groove:
     filled from the apex by cutfill: d = cutdepth * (1 - cutfill), b = cutdepth * cutfill *
     tan(cutangle / 2). "trapezoid": b = cutwidth / 2, d = cutdepth, beta1/2 = wallangle1/2.
     """
-    return _groove(params, cut, jnp)
+    return groove(params, cut, jnp)
 
 
-def _chamfer_terms(params: FingerParams, xp):
+def chamfer_terms(params: FingerParams, xp):
     """(c, x_c): chamfer height on the back face at the tip [m], chamfer start along x [m]."""
     c = params.chfdepth * params.width
     x_c = params.length - c / xp.tan(params.chfangle)
@@ -323,8 +323,8 @@ class _Condition(NamedTuple):
 
 def _geometric_conditions(params: FingerParams, cut: str, xp) -> list[_Condition]:
     """The sanity conditions beyond the per-field bounds, each as lhs <= rhs (SI)."""
-    g = _groove(params, cut, xp)
-    c, x_c = _chamfer_terms(params, xp)
+    g = groove(params, cut, xp)
+    c, x_c = chamfer_terms(params, xp)
     w, phi = params.width, params.chfangle
     half_depth = params.depth / 2
     conds = []
@@ -404,7 +404,7 @@ def finger_sanity(params: FingerParams, cut: str) -> jnp.ndarray:
     for field in FINGER_FIELDS:
         lo, hi = PARAM_BOUNDS[field]
         v = jnp.asarray(getattr(params, field))
-        slack = _bound_slack(field)
+        slack = bound_slack(field)
         ok = ok & jnp.isfinite(v) & (v >= lo - slack) & (v <= hi + slack)
     for cond in _geometric_conditions(params, cut, jnp):
         ok = ok & cond.ok
@@ -412,7 +412,7 @@ def finger_sanity(params: FingerParams, cut: str) -> jnp.ndarray:
 
 
 def _fmt(field: str, value_si: float) -> str:
-    key, factor, unit = _SPEC_KEYS[field]
+    key, factor, unit = SPEC_KEYS[field]
     unit_si = {"mm": "m", "deg": "rad", "N": "N", "": ""}[unit]
     si = f"{value_si:.6g} {unit_si}".rstrip()
     return f"{si} (finger.{key} = {value_si * factor:.6g})"
@@ -458,7 +458,7 @@ def check_finger_params(params: FingerParams, cut: str) -> None:
             )
     for field, v in arrays.items():
         lo, hi = PARAM_BOUNDS[field]
-        bad = (v < lo - _bound_slack(field)) | (v > hi + _bound_slack(field))
+        bad = (v < lo - bound_slack(field)) | (v > hi + bound_slack(field))
         if bad.any():
             idx = tuple(int(i) for i in np.argwhere(bad)[0])
             raise ValueError(
@@ -540,8 +540,8 @@ def finger_boxes(params: FingerParams, cut: str) -> FingerBoxes:
       FingerBoxes with half_size (*B, 7, 3), pos (*B, 7, 3), quat (*B, 7, 4), rbound (*B, 7).
     """
     params = FingerParams(*(jnp.asarray(v, dtype=jnp.float32) for v in params))
-    g = _groove(params, cut, jnp)
-    c, x_c = _chamfer_terms(params, jnp)
+    g = groove(params, cut, jnp)
+    c, x_c = chamfer_terms(params, jnp)
     length, w, dep = params.length, params.width, params.depth
     phi = params.chfangle
     d = g.d
@@ -619,8 +619,8 @@ def finger_volume(params: FingerParams, cut: str) -> jnp.ndarray:
     V = length * width * depth - length * (groove cross-section) - depth * (chamfer triangle); the
     two cuts never overlap in a sane design (the groove stays above the chamfer).
     """
-    g = _groove(params, cut, jnp)
-    c, _ = _chamfer_terms(params, jnp)
+    g = groove(params, cut, jnp)
+    c, _ = chamfer_terms(params, jnp)
     groove_area = g.d * (g.b1 + g.b2) + 0.5 * g.d**2 * (jnp.tan(g.beta1) + jnp.tan(g.beta2))
     chamfer_area = 0.5 * c**2 / jnp.tan(params.chfangle)
     blank = params.length * params.width * params.depth
@@ -653,8 +653,8 @@ def stress_index(params: FingerParams, cut: str, limit_pa: float = 25e6) -> jnp.
     Returns:
       (*B,) float32 index.
     """
-    g = _groove(params, cut, jnp)
-    c, x_c = _chamfer_terms(params, jnp)
+    g = groove(params, cut, jnp)
+    c, x_c = chamfer_terms(params, jnp)
     tan_phi = jnp.tan(params.chfangle)
     x_tcp = params.length - params.tcpoffset
     h0 = params.width - g.d
@@ -706,8 +706,8 @@ def finger_mesh(params: FingerParams, cut: str) -> trimesh.Trimesh:
     """
     check_finger_params(params, cut)
     p = _scalar_params(params)
-    g = _groove(p, cut, np)
-    c, x_c = _chamfer_terms(p, np)
+    g = groove(p, cut, np)
+    c, x_c = chamfer_terms(p, np)
     length, w, dep = p.length, p.width, p.depth
     e = _MESH_EPS_M
     blank = trimesh.creation.box(
@@ -1004,7 +1004,7 @@ SYMMETRY_MAX_ORDER = 24
 
 
 def _manifold(mesh: trimesh.Trimesh):
-    import manifold3d
+    import manifold3d  # optional dependency
 
     return manifold3d.Manifold(
         mesh=manifold3d.Mesh(
@@ -1097,7 +1097,7 @@ def load_part(
         hull = _reduce_hull(mesh.vertices, spec.max_hull_vertices)
         return Part(mesh, (hull,), name, _volume_deviation((hull,), mesh))
 
-    import coacd
+    import coacd  # optional dependency
 
     options = {**COACD_DEFAULTS, **(coacd_options or {})}
     coacd.set_log_level("error")

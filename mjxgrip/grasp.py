@@ -34,8 +34,8 @@ import numpy as np
 
 from mjxgrip import geometry
 from mjxgrip import scene as scene_lib
+from mjxgrip._jax import host_jit, map_prefix
 from mjxgrip.config import ConfigError, PartSpec, PerturbSpec, TaskSpec
-from mjxgrip.parallel import host_jit, map_prefix
 
 __all__ = [
     "Status",
@@ -279,7 +279,7 @@ _part_reach_host = host_jit(part_reach, static_argnums=0)
 # Engines
 
 
-def _phase_ends(task: TaskSpec) -> tuple[int, int, int]:
+def phase_ends(task: TaskSpec) -> tuple[int, int, int]:
     na, nc, nl, nh = phase_steps(task)
     return na + nc - 1, na + nc + nl - 1, na + nc + nl + nh - 1
 
@@ -390,7 +390,7 @@ def simulate_c(
       C MuJoCo (a short `time_hold`: a SIM_FAILURE in `classify`); its warning is not printed
       (`c_warnings`), and any other C warning is raised as a RuntimeWarning.
     """
-    from mujoco import rollout
+    from mujoco import rollout  # heavy: lazy
 
     params = jax.tree_util.tree_map(np.asarray, params)
     num_designs = int(np.shape(params.length)[0])
@@ -423,7 +423,7 @@ def simulate_c(
             d.act[:] = act
             mujoco.mj_getState(m0, d, init[k * num_perts + i], spec)
     ctrl = control_schedule(task).astype(np.float64)[None]
-    ends = _phase_ends(task)
+    ends = phase_ends(task)
     total = num_designs * num_perts
     out = np.empty((total, 3, m0.nq))
     qvel = np.empty((total, m0.nv))
@@ -470,7 +470,7 @@ def put_model(model: mujoco.MjModel, impl: str, device: Any = None) -> Any:
     iteration caps reached are not printed: the caps (`opt.iterations`, `opt.ls_iterations`) are
     deliberate settings, as in C MuJoCo, which counts them silently. Buffer overflows (contacts,
     constraint rows) still print."""
-    from mujoco import mjx
+    from mujoco import mjx  # heavy: lazy
 
     mx = mjx.put_model(model, impl=impl, device=device)
     if impl == "warp":
@@ -483,7 +483,7 @@ def put_model(model: mujoco.MjModel, impl: str, device: Any = None) -> Any:
 def warp_warn_mask() -> int:
     """MuJoCo Warp's `opt.warn_overflow` bits kept by `put_model`: all but the solver's
     iteration caps."""
-    from mujoco.mjx.third_party.mujoco_warp import OverflowType as O  # noqa: N814
+    from mujoco.mjx.third_party.mujoco_warp import OverflowType as O  # noqa: N814  # heavy: lazy
 
     return int(~(O.ITERATIONS | O.LS_ITERATIONS))
 
@@ -507,7 +507,7 @@ def limit_warp_graph_cache(limit: int = WARP_GRAPH_CACHE) -> int:
     Returns:
       the number of FFI calls limited.
     """
-    from mujoco.mjx.warp import ffi
+    from mujoco.mjx.warp import ffi  # heavy: lazy
 
     registry = getattr(ffi, "_JAX_CALLABLE_VARIADIC_TUPLE_REGISTRY", {})
     for call in registry.values():
@@ -522,7 +522,7 @@ def make_template_data(model: mujoco.MjModel, impl: str, num_rollouts: int) -> A
     builds its data from the C MjModel."""
     if impl != "warp":
         return None
-    from mujoco import mjx
+    from mujoco import mjx  # heavy: lazy
 
     return mjx.make_data(
         model, impl="warp", naconmax=WARP_CONTACTS_PER_WORLD * num_rollouts, njmax=WARP_NJMAX
@@ -557,10 +557,10 @@ def simulate_mjx(
       a contact or constraint buffer has NaN `qvel_hold` (a SIM_FAILURE in `classify`). Jit at
       the caller.
     """
-    from mujoco import mjx
+    from mujoco import mjx  # heavy: lazy
 
     ctrl = jnp.asarray(control_schedule(task))
-    ends = jnp.asarray(_phase_ends(task), jnp.int32)
+    ends = jnp.asarray(phase_ends(task), jnp.int32)
     perts = jnp.asarray(perturbations, jnp.float32)
 
     left, right = scene.finger_qpos_adr
@@ -707,7 +707,7 @@ def simulate_designs_mjx(
 def _warp_lost_physics() -> int:
     """MuJoCo Warp's overflow bits that mean contacts or constraints were dropped (not the
     solver's iteration caps, which C MuJoCo also applies)."""
-    from mujoco.mjx.third_party.mujoco_warp import OverflowType as O  # noqa: N814
+    from mujoco.mjx.third_party.mujoco_warp import OverflowType as O  # noqa: N814  # heavy: lazy
 
     return int(O.NEFC | O.NJMAX_NNZ | O.BROADPHASE | O.NARROWPHASE | O.CCD | O.NVMAX)
 
@@ -791,6 +791,7 @@ def _in_hand(scene: scene_lib.Scene, task: TaskSpec, qpos: jax.Array) -> jax.Arr
 
 
 _in_hand_host = host_jit(_in_hand, static_argnums=(0, 1))  # the C engine's hold window
+in_hand = _in_hand  # public: the outcome table of `mjxgrip align` reads it
 
 
 def _finite_part_position(scene: scene_lib.Scene, qpos: jax.Array) -> jax.Array:
@@ -816,7 +817,7 @@ def sim_failure_kinds(
         finite &= jnp.all(jnp.isfinite(q), -1)
     part_h = _finite_part_position(scene, qpos[2])
     dt = task.sim.timestep_s
-    expected_t = _phase_ends(task)[-1] * dt + dt
+    expected_t = phase_ends(task)[-1] * dt + dt
     return {
         "non_finite": ~finite,
         "c_reset": jnp.abs(jnp.asarray(snaps.time_hold, jnp.float32) - expected_t) > 0.5 * dt,

@@ -18,12 +18,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import mujoco
 import numpy as np
+from matplotlib.figure import Figure
+from PIL import Image
 
 from mjxgrip import geometry, grasp
 from mjxgrip import scene as scene_lib
@@ -34,6 +37,7 @@ __all__ = [
     "FINGER_RGBA",
     "VIEWS",
     "View",
+    "check_perturbation",
     "render_model",
     "phase_end_steps",
     "replay",
@@ -93,11 +97,11 @@ def render_model(scene: scene_lib.Scene, params: geometry.FingerParams) -> mujoc
 def phase_end_steps(task: TaskSpec) -> dict[str, int]:
     """The step index (into `grasp.control_schedule`) that ends each phase: the states
     `grasp.Snapshots` records (qpos_close, qpos_lift, qpos_hold)."""
-    close, lift, hold = grasp._phase_ends(task)
+    close, lift, hold = grasp.phase_ends(task)
     return {"close": close, "lift": lift, "hold": hold}
 
 
-def _check_perturbation(perturbation: Any) -> np.ndarray:
+def check_perturbation(perturbation: Any) -> np.ndarray:
     p = np.asarray(perturbation, np.float64)
     if p.shape != (3,) or not np.isfinite(p).all():
         raise InputError(
@@ -127,7 +131,7 @@ def replay(
     Returns:
       qpos after each of `steps`, (len(steps), nq) float64.
     """
-    p = _check_perturbation(perturbation)
+    p = check_perturbation(perturbation)
     ctrl = grasp.control_schedule(task).astype(np.float64)
     steps = [int(s) for s in steps]
     bad = [s for s in steps if not 0 <= s < len(ctrl)]
@@ -246,8 +250,6 @@ def grasp_sheet(
 ):
     """A matplotlib Figure (object API) of `images` (len(phases), len(views), H, W, 3): one row
     per phase ("end of the close", ...), one column per view, each panel titled."""
-    from matplotlib.figure import Figure
-
     rows, cols = len(phases), len(views)
     h, w = images.shape[2:4]
     fig = Figure(figsize=(3.2 * cols * w / h + 0.2, 3.2 * rows + 0.6))
@@ -266,8 +268,6 @@ def grasp_sheet(
 
 def write_gif(frames: np.ndarray, path: str | Path, *, fps: float = 12.0) -> Path:
     """An animated GIF (Pillow) of frames (N, H, W, 3) uint8, looping."""
-    from PIL import Image
-
     frames = np.asarray(frames, np.uint8)
     if frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) == 0:
         raise InputError(f"write_gif: frames must be (N, H, W, 3), got shape {frames.shape}")
@@ -387,7 +387,7 @@ def grasp_pictures(
     Returns:
       {"png": file name, "gif": file name or None, "perturbation": [dx_m, dy_m, dtheta_rad]}.
     """
-    p = _check_perturbation(perturbation)
+    p = check_perturbation(perturbation)
     out = Path(out_dir)
     model = render_model(scene, params)
     ends = phase_end_steps(task)
@@ -447,7 +447,7 @@ def design_pictures(
 
 
 def plane_perturbations(task: TaskSpec, extra: np.ndarray) -> tuple[np.ndarray, int]:
-    """The grasps of `mjxgrip run`'s Fig. 1 (`workflow._plane_outcomes`), in its order: the grid's
+    """The grasps of `mjxgrip run`'s Fig. 1 (`workflow.plane_outcomes`), in its order: the grid's
     plane at the centre's dx, then `extra` (N, 3); and the index of the nominal grasp."""
     grid, (nx, ny, nt) = grasp.grid_perturbations(task.perturb)
     plane = grid.reshape(nx, ny * nt, 3)[nx // 2]
@@ -469,8 +469,6 @@ def outcome_pictures(
     """`pick_grasps` over one design's `outcomes` (leading shape (P,)) and `design_pictures` of
     them. Without an OpenGL context (headless without `MUJOCO_GL=egl`) the pictures are skipped
     with a UserWarning, and the dict says so: a report's numbers do not depend on them."""
-    import warnings
-
     picked = pick_grasps(
         task,
         perturbations,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-from mjxgrip import api, config, figures, grasp, optimize
+from mjxgrip import config, figures, grasp
 
 
 def _tick_labels(fig, axis):
@@ -121,7 +121,9 @@ def test_outcome_map_labels():
     perts, shape = grasp.grid_perturbations(task.perturb)
     aligned = np.abs(perts[:, 2]) < 0.05
     status = np.full(len(perts), int(grasp.Status.SUCCESS))
-    fig = api.outcome_map_figure(aligned, status, shape, task.perturb, (0.002, 0.002, 0.0), "map")
+    axes = grasp.grid_axes(task.perturb)
+    box = (0.002, 0.002, 0.0)
+    fig = figures.outcome_map_figure(aligned, status, shape, axes, box, grasp.Status, "map")
     a, b, bar = fig.axes
     assert a.get_xlabel() == b.get_xlabel() == "perturbation dtheta [deg]"
     assert a.get_ylabel() == "perturbation dx (closing axis) [mm]"
@@ -139,7 +141,7 @@ def test_convergence_and_pareto_labels():
         )
         for g in range(3)
     ]
-    fig = optimize.convergence_figure(history, 2)
+    fig = figures.convergence_figure(history, 2)
     ax, ax2 = fig.axes
     assert ax.get_xlabel() == "objective evaluations"
     assert ax.get_ylabel() == "objective (lower is better)"
@@ -151,7 +153,7 @@ def test_convergence_and_pareto_labels():
         "valid": np.array([True, True, False]),
         "front": np.array([0, 1]),
     }
-    fig = optimize.pareto_figure(points)
+    fig = figures.pareto_figure(points)
     (ax,) = fig.axes
     assert ax.get_xlabel() == "vision runtime per pick (s)"
     assert ax.get_ylabel() == "compensation margin (rate - target)"

@@ -345,7 +345,7 @@ def test_c_blow_ups_are_sim_failures_and_not_printed(sc, task, capfd, monkeypatc
     before = mujoco.get_mju_user_warning()
     out, snaps = _run(blowing, task, _params(task), np.zeros((2, 3)))
     assert (np.asarray(out.status) == grasp.Status.SIM_FAILURE).all()
-    full_time = (grasp._phase_ends(task)[-1] + 1) * task.sim.timestep_s
+    full_time = (grasp.phase_ends(task)[-1] + 1) * task.sim.timestep_s
     assert np.all(np.asarray(snaps.time_hold) < 0.5 * full_time)  # reset by C MuJoCo
     printed = capfd.readouterr()
     assert "unstable" not in printed.out + printed.err

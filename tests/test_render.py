@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjxgrip import api, config, geometry, grasp, render
+from mjxgrip import align, api, config, geometry, grasp, render
 from mjxgrip import scene as scene_lib
 from mjxgrip.config import InputError
 
@@ -287,8 +287,8 @@ def test_show_renders_a_run_folder_from_its_final_design(tmp_path):
     export.write_design_toml(
         tmp_path / export.DESIGN_FILE, dataclasses.replace(task, finger=chosen)
     )
-    res = api.show_report(tmp_path, (0.0, 0.0, 0.0), width=W, height=H, gif_frames=3)
+    res = align.show_report(tmp_path, (0.0, 0.0, 0.0), width=W, height=H, gif_frames=3)
     assert res["task_from"].endswith("final_design.toml")
     assert (tmp_path / "show" / res["png"]).is_file()
     assert (tmp_path / "show" / res["gif"]).is_file()
-    assert api.load_run_folder(tmp_path)[0].finger == chosen
+    assert align.load_run_folder(tmp_path)[0].finger == chosen

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjxgrip import figures
 from mjxgrip.config import InputError, TaskSpec, task_to_dict
 from mjxgrip.kernels.ncc import ncc_flops
 from mjxgrip.vision.errors import (
@@ -28,7 +29,7 @@ from mjxgrip.vision.errors import (
     render_scene_set,
     runtime_model_to_dict,
 )
-from mjxgrip.vision.match import _validate_host_images, locate_poses, match_templates
+from mjxgrip.vision.match import locate_poses, match_templates, validate_host_images
 from mjxgrip.vision.opencv import opencv_bank, opencv_match
 from mjxgrip.vision.templates import build_template_bank, match_layout
 
@@ -147,7 +148,7 @@ def measure_runtime(
     x_dev = jnp.asarray(images)
     it = list(steps_deg)
     if progress:
-        from tqdm import tqdm
+        from tqdm import tqdm  # heavy: lazy
 
         it = tqdm(it, desc="runtime", unit="step")
     for step_deg in it:
@@ -185,13 +186,13 @@ def measure_runtime(
 
 def _outline_polygons(task: TaskSpec, pose) -> list[np.ndarray]:
     """Image outlines (list of (M, 2) float arrays) of the part's hulls at a pose."""
-    import cv2
+    import cv2  # optional dependency
 
-    from mjxgrip.vision.camera import _matrices_from_spec
-    from mjxgrip.vision.render import _part_geometry_np
+    from mjxgrip.vision.camera import matrices_from_spec
+    from mjxgrip.vision.render import part_geometry_np
 
-    g = _part_geometry_np(task.part)
-    k, r, t = _matrices_from_spec(task.vision)
+    g = part_geometry_np(task.part)
+    k, r, t = matrices_from_spec(task.vision)
     c, s = math.cos(pose[2]), math.sin(pose[2])
     rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
     polys = []
@@ -210,7 +211,7 @@ def draw_detections(
 
     Colours: truth green, detection red, ambiguous orange, anything else blue.
     """
-    import cv2
+    import cv2  # optional dependency
 
     img = (np.clip(image, 0, 1) * 255).astype(np.uint8)
     img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
@@ -230,7 +231,6 @@ def draw_detections(
 
 def _fig3(path: Path, rows: list[dict], runtime: dict) -> None:
     """`mjxgrip vision`'s Fig. 3 (`figures.fig3_figure`, the one implementation `run` uses too)."""
-    from mjxgrip import figures
 
     series = []
     if "jax_s" in runtime:
@@ -347,7 +347,7 @@ def vision_report(task: TaskSpec, out_dir: Path, *, progress: bool = True) -> di
         )
         for i in range(nshow)
     ]
-    import cv2
+    import cv2  # optional dependency
 
     cv2.imwrite(str(out_dir / "detections.png"), np.concatenate(tiles, axis=1))
 
@@ -379,7 +379,7 @@ def read_image(image_path: str, task: TaskSpec) -> np.ndarray:
       PermissionError: the file cannot be read. ValueError: not a decodable image, or a size other
       than the camera's (vision.image_width_px x image_height_px).
     """
-    import cv2
+    import cv2  # optional dependency
 
     p = Path(image_path)
     name = repr(str(image_path))
@@ -412,7 +412,7 @@ def read_image(image_path: str, task: TaskSpec) -> np.ndarray:
         )
     scale = 65535.0 if raw.dtype == np.uint16 else 255.0
     img = raw.astype(np.float32) / scale
-    return _validate_host_images(img, h, w)
+    return validate_host_images(img, h, w)
 
 
 def _finite(x: float) -> float | None:
@@ -434,16 +434,16 @@ def locate_report(image_path: str, task: TaskSpec, out_dir: Path) -> dict:
     Raises:
       see `read_image`.
     """
-    import cv2
+    import cv2  # optional dependency
 
-    from mjxgrip.vision.match import _THRESHOLDS
+    from mjxgrip.vision.match import THRESHOLDS
     from mjxgrip.vision.verdict import VERDICTS
 
     p = Path(image_path)
     img = read_image(image_path, task)
     bank = build_template_bank(task)
     det = locate_poses(task, img, bank=bank)
-    thresholds = _THRESHOLDS[(task, bank.num_templates, bank.step_rad)]
+    thresholds = THRESHOLDS[(task, bank.num_templates, bank.step_rad)]
     verdict = VERDICTS[int(det.verdict[0])]
     pose = np.asarray(det.pose[0], float)
     out_dir = Path(out_dir)
