@@ -272,21 +272,21 @@ def _align(tmp_path, name, sets):
 def test_align_cli_writes_the_same_outputs_for_an_imprint_finger(tmp_path):
     param = _align(tmp_path, "param", [])
     imp = _align(tmp_path, "imprint", CHEAP_IMPRINT)
-    assert {p.name for p in param.iterdir()} == {
-        "outcome_map.png",
-        "outcomes.csv",
-        "metrics.json",
-        "finger.stl",
-    }
-    assert {p.name for p in imp.iterdir()} == {
-        "outcome_map.png",
-        "outcomes.csv",
-        "metrics.json",
-        "finger_left.stl",
-        "finger_right.stl",
-    }
     mp = json.loads((param / "metrics.json").read_text())
     mi = json.loads((imp / "metrics.json").read_text())
+
+    def pictures(m):  # the grasp pictures metrics.json lists (render.outcome_pictures)
+        files = {
+            v.get(k) for v in m["pictures"].values() if isinstance(v, dict) for k in ("png", "gif")
+        }
+        return files - {None}
+
+    base = {"outcome_map.png", "outcomes.csv", "metrics.json"}
+    assert {"grasp_nominal.png", "grasp_nominal.gif"} <= pictures(mp)
+    assert {"grasp_nominal.png", "grasp_nominal.gif"} <= pictures(mi)
+    assert {p.name for p in param.iterdir()} == base | {"finger.stl"} | pictures(mp)
+    expected = base | {"finger_left.stl", "finger_right.stl"} | pictures(mi)
+    assert {p.name for p in imp.iterdir()} == expected
     assert set(mi) == set(mp) | {"imprint"}
     assert set(mi["finger"]) == set(mp["finger"])
     assert set(mi["capability_box"]) == set(mp["capability_box"])
