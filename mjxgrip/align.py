@@ -34,9 +34,6 @@ from mjxgrip.files import check_writable_dir
 __all__ = ["align_report", "load_run_folder", "show_report", "symmetry_report"]
 
 
-_in_hand_host = host_jit(grasp.in_hand, static_argnums=(0, 1))  # [x, y, yaw, z - hand z]
-
-
 def symmetry_report(task: TaskSpec, part: geometry.Part) -> dict[str, Any]:
     """The part's rotational symmetry as configured (`part.symmetry`) and as detected from its
     mesh (`geometry.detect_symmetry`); warns (UserWarning) when they differ, since the yaw check
@@ -197,8 +194,10 @@ def align_report(task: TaskSpec, out_dir: str | Path, *, progress: bool = True) 
     err = np.asarray(outc.error)[0]
     tilt = np.asarray(outc.tilt_rad)[0]
     # the part's height in the hand at the end of the hold (part origin - the hand's grasp
-    # height, grasp.in_hand's 4th component) and its change against the nominal grasp
-    z_hold = np.asarray(_in_hand_host(sc, task, np.asarray(snaps.qpos_hold, np.float32)))[0, :, 3]
+    # height, grasp.in_hand_host's 4th component) and its change against the nominal grasp
+    z_hold = np.asarray(grasp.in_hand_host(sc, task, np.asarray(snaps.qpos_hold, np.float32)))[
+        0, :, 3
+    ]
     err_z = np.asarray(outc.err_z)[0]  # its change against the nominal grasp
     rows = [
         "dx_mm,dy_mm,dtheta_deg,status,aligned,err_x_mm,err_y_mm,err_theta_deg,err_tilt_deg,"

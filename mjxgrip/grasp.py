@@ -296,7 +296,7 @@ def _hold_motion_np(state: np.ndarray, model: mujoco.MjModel, scene, task) -> np
     first, last = hold_window_steps(task)
     qpos_off = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME)
     q = state[:, first : last + 1, qpos_off : qpos_off + model.nq]
-    pose = np.asarray(_in_hand_host(scene, task, q.astype(np.float32)), np.float64)
+    pose = np.asarray(in_hand_host(scene, task, q.astype(np.float32)), np.float64)
     jaw = q[..., scene.finger_qpos_adr[0]]
     span = lambda x: x.max(1) - x.min(1)  # noqa: E731
     yaw = np.unwrap(pose[..., 2], axis=1)
@@ -790,8 +790,8 @@ def _in_hand(scene: scene_lib.Scene, task: TaskSpec, qpos: jax.Array) -> jax.Arr
     return jnp.stack([pos[..., 0], pos[..., 1], _yaw(quat), pos[..., 2] - hand_z], -1)
 
 
-_in_hand_host = host_jit(_in_hand, static_argnums=(0, 1))  # the C engine's hold window
-in_hand = _in_hand  # public: the outcome table of `mjxgrip align` reads it
+# [x, y, yaw, z - hand z] of host-side qpos: the C engine's hold window, `mjxgrip align`'s table
+in_hand_host = host_jit(_in_hand, static_argnums=(0, 1))
 
 
 def _finite_part_position(scene: scene_lib.Scene, qpos: jax.Array) -> jax.Array:
